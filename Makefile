@@ -1,0 +1,60 @@
+# posematcher: set-up and the main jobs. Every target does its own set-up, idempotently.
+#   make demo   - the main job (bundled object, shipped weights)
+#   make test   - the test suite
+#   make bench  - the quick kernel benchmark table (bench/run_all.py --quick)
+#   make asan-test - the kernel tests against an AddressSanitizer + UBSan build of the core
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+APT_PKGS := g++ make python3 python3-venv python3-dev libeigen3-dev libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri
+export PYTHONPATH := $(CURDIR)$(if $(PYTHONPATH),:$(PYTHONPATH))
+PYTEST_ARGS ?= -n 2 -q
+
+.PHONY: sysdeps venv build test demo bench asan-build asan-test clean
+
+sysdeps:
+	@missing=$$(for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "apt-get install $$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(VENV)/.deps-stamp: requirements.txt
+	@$(MAKE) --no-print-directory sysdeps
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	touch $@
+
+venv: $(VENV)/.deps-stamp
+
+define cmake_build
+	$(VENV)/bin/cmake -S . -B $(1) -G Ninja -DCMAKE_BUILD_TYPE=Release $(2) \
+	  -DPython_EXECUTABLE=$(abspath $(PY)) -Dpybind11_DIR=$$($(PY) -m pybind11 --cmakedir) >/dev/null
+	$(VENV)/bin/cmake --build $(1)
+endef
+
+build: venv
+	$(call cmake_build,build/release,-DPOSEMATCHER_INPLACE=ON)
+
+test: build
+	POSEMATCHER_REQUIRE_CORE=1 $(PY) -m pytest $(PYTEST_ARGS)
+
+bench: build
+	$(PY) bench/run_all.py --quick
+
+demo: build
+	$(PY) bench/run_all.py --quick
+
+asan-build: venv
+	$(call cmake_build,build/asan,-DPOSEMATCHER_SANITIZE=ON)
+
+# Runs the kernel tests against the sanitizer build (LD_PRELOAD: ASan must be the first DSO loaded).
+asan-test: asan-build
+	LD_PRELOAD=$$(g++ -print-file-name=libasan.so):$$(g++ -print-file-name=libubsan.so) \
+	ASAN_OPTIONS=detect_leaks=0:alloc_dealloc_mismatch=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	POSEMATCHER_CORE=$$(ls build/asan/_core*.so) POSEMATCHER_REQUIRE_CORE=1 \
+	$(PY) -m pytest -q -p no:xdist tests/ops -x
+
+clean:
+	rm -rf build posematcher/_core*.so

@@ -1,0 +1,18 @@
+# Build options of posematcher._core.
+#   POSEMATCHER_NATIVE   -march=native (default ON: source builds tune for the build machine)
+#   POSEMATCHER_SANITIZE AddressSanitizer + UndefinedBehaviorSanitizer build (see README, "Sanitizers")
+#   POSEMATCHER_INPLACE  write the module into the source tree's posematcher/ (development builds)
+option(POSEMATCHER_NATIVE "Compile with -march=native" ON)
+option(POSEMATCHER_SANITIZE "Build with -fsanitize=address,undefined" OFF)
+option(POSEMATCHER_INPLACE "Place the built module in the source tree (posematcher/)" OFF)
+
+function(posematcher_apply_options target)
+  target_compile_options(${target} PRIVATE -O3 -Wall -Wextra -Wno-unused-parameter)
+  if(POSEMATCHER_NATIVE)
+    target_compile_options(${target} PRIVATE -march=native)
+  endif()
+  if(POSEMATCHER_SANITIZE)
+    target_compile_options(${target} PRIVATE -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined -g)
+    target_link_options(${target} PRIVATE -fsanitize=address,undefined)
+  endif()
+endfunction()
