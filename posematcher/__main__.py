@@ -1,0 +1,6 @@
+"""``python -m posematcher COMMAND ...`` (see :mod:`posematcher.cli`)."""
+import sys
+
+from .cli import main
+
+sys.exit(main())

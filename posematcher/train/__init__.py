@@ -1,0 +1,19 @@
+"""Training: the trainer (:class:`Trainer`, ``posematcher train``), its configuration, schedule, checkpoints,
+resumable sampling, DDP helpers, validation metrics and run summaries."""
+from .checkpoint import Checkpoint, latest_checkpoint, list_checkpoints, load_checkpoint, save_checkpoint
+from .config import PRESETS as TRAIN_PRESETS
+from .config import TrainConfig
+from .distributed import DistInfo, init_distributed
+from .sampler import ResumableDistributedSampler, SeededDataset
+from .schedule import WarmupCosine, lr_at, lr_factor
+from .summary import summarize, write_summary
+from .trainer import RunLockedError, Trainer
+from .validate import coarse_match_counts, pnp_pose, validate_posematcher
+
+__all__ = [
+    "TrainConfig", "TRAIN_PRESETS", "Trainer", "RunLockedError",
+    "WarmupCosine", "lr_at", "lr_factor",
+    "Checkpoint", "save_checkpoint", "load_checkpoint", "latest_checkpoint", "list_checkpoints",
+    "ResumableDistributedSampler", "SeededDataset", "DistInfo", "init_distributed",
+    "coarse_match_counts", "pnp_pose", "validate_posematcher", "summarize", "write_summary",
+]

@@ -1,0 +1,139 @@
+"""A run's summary from its CSV logs: ``RUN_DIR/summary.json`` and ``RUN_DIR/loss_curve.png``.
+
+``summary.json``: ``steps`` (last logged step), ``total_steps`` and ``finished`` (from the newest checkpoint),
+``samples`` (samples seen), ``hours`` (training time, summed over sessions), ``samples_per_s`` (median of the
+logged steps), ``loss_first`` / ``loss_last`` (means of the first / last 5% of the logged steps, at least one
+row), ``val`` (the last validation row) and ``val_best`` (the best value of each validation metric).
+
+Usage: ``python -m posematcher train-summary RUN_DIR`` (the trainer also refreshes it at the end of a session
+and at epoch ends).
+"""
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+from .logger import read_csv
+
+__all__ = ["summarize", "write_summary"]
+
+
+def _num(s: str) -> float:
+    try:
+        return float(s)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def summarize(run_dir: str | Path) -> dict[str, Any]:
+    """The summary dict of ``run_dir`` (see the module docstring)."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise ValueError(f"run_dir: no such directory {str(d)!r}")
+    rows = read_csv(d / "log.csv")
+    val = read_csv(d / "val.csv")
+    out: dict[str, Any] = {"run_dir": str(d), "steps": 0, "samples": 0, "hours": 0.0}
+    cfg_path = d / "config.json"
+    cfg = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+    if cfg:
+        out.update(model=cfg.get("model"), batch_size=cfg.get("batch_size"), precision=cfg.get("precision"))
+    from .checkpoint import latest_checkpoint, load_checkpoint
+
+    ck = latest_checkpoint(d / "checkpoints")
+    world = 1
+    if ck is not None:
+        st = load_checkpoint(ck).state
+        world = int(st.get("world_size", 1))
+        out.update(total_steps=int(st["total_steps"]), checkpoint_step=int(ck.stem.split("_")[1]),
+                   finished=int(ck.stem.split("_")[1]) >= int(st["total_steps"]), world_size=world,
+                   samples=int(st.get("samples_seen", 0)), hours=float(st.get("train_seconds", 0.0)) / 3600.0)
+    if rows:
+        steps = [int(_num(r["step"])) for r in rows]
+        loss = [_num(r.get("loss", "")) for r in rows]
+        out["steps"] = steps[-1]
+        out["hours"] = max(out["hours"], _num(rows[-1].get("hours", "0")))
+        if not out["samples"] and cfg.get("batch_size"):
+            out["samples"] = steps[-1] * int(cfg["batch_size"]) * world
+        sps = [x for x in (_num(r.get("samples_per_s", "")) for r in rows) if math.isfinite(x)]
+        out["samples_per_s"] = statistics.median(sps) if sps else None
+        k = max(1, len(rows) // 20)
+        head = [x for x in loss[:k] if math.isfinite(x)]
+        tail = [x for x in loss[-k:] if math.isfinite(x)]
+        out["loss_first"] = _finite(statistics.fmean(head)) if head else None
+        out["loss_last"] = _finite(statistics.fmean(tail)) if tail else None
+    if val:
+        last = {k: _num(v) for k, v in val[-1].items()}
+        out["val"] = {k: _finite(v) for k, v in last.items()}
+        best = {}
+        for key in last:
+            if key in ("step", "epoch"):
+                continue
+            xs = [_num(r.get(key, "")) for r in val]
+            xs = [x for x in xs if math.isfinite(x)]
+            if xs:
+                best[key] = max(xs)
+        out["val_best"] = best
+    return out
+
+
+def _plot(run_dir: Path, rows: list[dict[str, str]], val: list[dict[str, str]], path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+    except Exception:
+        return False
+    steps = [_num(r["step"]) for r in rows]
+    fig, axes = plt.subplots(1, 2 if val else 1, figsize=(11 if val else 6, 4), squeeze=False)
+    ax = axes[0][0]
+    loss_keys = [k for k in rows[0] if k.startswith("loss")]
+    for k in loss_keys:
+        ys = [_num(r.get(k, "")) for r in rows]
+        if any(math.isfinite(y) and y > 0 for y in ys):
+            ax.plot(steps, ys, label=k, linewidth=1.5 if k == "loss" else 0.8, alpha=1.0 if k == "loss" else 0.7)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    if all(_num(r.get("loss", "nan")) > 0 for r in rows):
+        ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(run_dir.name)
+    if val:
+        ax2 = axes[0][1]
+        vs = [_num(r["step"]) for r in val]
+        for k in val[0]:
+            if k in ("step", "epoch"):
+                continue
+            ax2.plot(vs, [_num(r.get(k, "")) for r in val], marker="o", label=k)
+        ax2.set_xlabel("step")
+        ax2.set_ylabel("validation")
+        ax2.set_ylim(-0.02, 1.02)
+        ax2.grid(True, alpha=0.3)
+        ax2.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
+    return True
+
+
+def write_summary(run_dir: str | Path) -> dict[str, Any]:
+    """Writes ``summary.json`` and (when matplotlib imports and there are rows) ``loss_curve.png``."""
+    from .checkpoint import atomic_write_text
+
+    d = Path(run_dir)
+    s = summarize(d)
+    rows = read_csv(d / "log.csv")
+    if rows:
+        s["loss_curve"] = "loss_curve.png" if _plot(d, rows, read_csv(d / "val.csv"), d / "loss_curve.png") else None
+    atomic_write_text(d / "summary.json", json.dumps(s, indent=2) + "\n")
+    return s
