@@ -4,7 +4,7 @@ from .checkpoint import Checkpoint, latest_checkpoint, list_checkpoints, load_ch
 from .config import PRESETS as TRAIN_PRESETS
 from .config import TrainConfig
 from .distributed import DistInfo, init_distributed
-from .sampler import ResumableDistributedSampler, SeededDataset
+from .sampler import QueriesPerObject, ResumableDistributedSampler, SeededDataset
 from .schedule import WarmupCosine, lr_at, lr_factor
 from .summary import summarize, write_summary
 from .trainer import RunLockedError, Trainer
@@ -14,6 +14,6 @@ __all__ = [
     "TrainConfig", "TRAIN_PRESETS", "Trainer", "RunLockedError",
     "WarmupCosine", "lr_at", "lr_factor",
     "Checkpoint", "save_checkpoint", "load_checkpoint", "latest_checkpoint", "list_checkpoints",
-    "ResumableDistributedSampler", "SeededDataset", "DistInfo", "init_distributed",
+    "ResumableDistributedSampler", "SeededDataset", "QueriesPerObject", "DistInfo", "init_distributed",
     "coarse_match_counts", "pnp_pose", "validate_posematcher", "summarize", "write_summary",
 ]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -88,6 +89,15 @@ def config_from_args(args: argparse.Namespace):
     return cfg.replace(**changes)
 
 
+def _finite(x):
+    """NaN/inf -> None, so that the printed result is strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    return x
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     data = Path(args.data)
     if not data.is_dir():
@@ -103,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train_from_config(cfg, resume=args.resume,
                                time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit)
     if result.get("rank", 0) == 0:
-        print(json.dumps({k: v for k, v in result.items() if k != "rank"}), file=sys.stdout)
+        print(json.dumps(_finite({k: v for k, v in result.items() if k != "rank"})), file=sys.stdout)
     return 0
 
 

@@ -30,7 +30,8 @@ DEVICES = ("auto", "cpu", "cuda")
 
 # Fields that may differ between a run and its resumption: they do not change the optimisation trajectory.
 RESUME_MUTABLE = frozenset({"data", "out", "num_workers", "progress", "threads", "ckpt_every", "ckpt_minutes",
-                            "keep_last", "log_every", "device"})
+                            "keep_last", "log_every", "device", "val_data", "val_every", "val_max_samples",
+                            "val_batch_size", "pnp_reproj_px", "pnp_iterations"})
 
 
 def _int(name: str, v: Any, lo: int = 0) -> None:
@@ -52,6 +53,11 @@ class TrainConfig:
         model: the model preset (:func:`posematcher.model.build_model`): ``"paper"`` or ``"cpu_small"``.
         use_kernels: run the model's ops on the C++ kernels (``backend="auto"``) instead of the torch references.
         data: the training data, a BOP directory (``posematcher render``).
+        split: the BOP split of ``data`` (and of ``val_data``) to read.
+        val_data: a separate BOP directory of validation objects ("" = hold out ``val_fraction`` of the objects
+            of ``data``, which are then not trained on).
+        val_fraction: fraction of the objects of ``data`` held out for validation when ``val_data`` is ""
+            (at least one object when there are two or more; 0 = none).
         out: the run directory (checkpoints, ``config.json``, ``log.csv``, ``val.csv``, summary).
         epochs: number of epochs (paper: 50).
         max_steps: 0 = ``epochs * steps_per_epoch``; otherwise the run (and its schedule) stops at this step.
@@ -88,6 +94,9 @@ class TrainConfig:
     model: str = "paper"
     use_kernels: bool = True
     data: str = ""
+    split: str = "train_pbr"
+    val_data: str = ""
+    val_fraction: float = 0.05
     out: str = ""
     epochs: int = 50
     max_steps: int = 0
@@ -126,7 +135,7 @@ class TrainConfig:
         for name in ("use_kernels", "channels_last", "find_unused_parameters", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
-        for name in ("data", "out"):
+        for name in ("data", "out", "split", "val_data"):
             if not isinstance(getattr(self, name), str):
                 raise TypeError(f"{name}: expected a path string, got {type(getattr(self, name)).__name__}")
         for name in ("epochs", "queries_per_object", "points_per_template", "batch_size", "lr_ref_batch",
@@ -143,6 +152,7 @@ class TrainConfig:
         _float("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         _float("grad_clip", self.grad_clip, 0.0)
         _float("ckpt_minutes", self.ckpt_minutes, 0.0)
+        _float("val_fraction", self.val_fraction, 0.0, 0.9)
         _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
         if (not isinstance(self.betas, tuple) or len(self.betas) != 2
                 or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in self.betas)):

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-__all__ = ["ResumableDistributedSampler", "SeededDataset", "sample_seed", "seeded_rng"]
+__all__ = ["ResumableDistributedSampler", "SeededDataset", "QueriesPerObject", "sample_seed", "seeded_rng"]
 
 
 def sample_seed(seed: int, epoch: int, index: int) -> int:
@@ -87,7 +87,9 @@ class ResumableDistributedSampler(DistributedSampler):
 
 class SeededDataset(Dataset):
     """Wraps a map-style dataset: item ``(epoch, index)`` is ``dataset[index]`` drawn under
-    :func:`seeded_rng` ``(sample_seed(seed, epoch, index))``.  A plain int key means epoch 0."""
+    :func:`seeded_rng` ``(sample_seed(seed, epoch, index))``, after ``dataset.set_epoch(epoch)`` when the dataset
+    has one (datasets that draw from their own ``(seed, epoch, index)`` generator).  A plain int key means
+    epoch 0."""
 
     def __init__(self, dataset: Dataset, seed: int = 0) -> None:
         self.dataset = dataset
@@ -98,5 +100,65 @@ class SeededDataset(Dataset):
 
     def __getitem__(self, key):
         epoch, index = key if isinstance(key, tuple) else (0, key)
+        if hasattr(self.dataset, "set_epoch") and getattr(self.dataset, "epoch", None) != epoch:
+            self.dataset.set_epoch(epoch)
         with seeded_rng(sample_seed(self.seed, epoch, index)):
             return self.dataset[index]
+
+
+class QueriesPerObject(Dataset):
+    """``queries`` query samples per object and epoch (the paper: 10 viewpoints of each object per epoch).
+
+    Item ``j`` of epoch ``e`` is ``dataset[groups[obj][perm[j % queries]]]`` with ``obj`` the ``j // queries``-th
+    object and ``perm`` a permutation of that object's views drawn from ``(seed, e, obj)`` (with replacement when
+    the object has fewer views than ``queries``).  Call :meth:`set_epoch` (:class:`SeededDataset` does).
+
+    Args:
+        dataset: the per-view dataset.
+        groups: ``{obj_id: indices into dataset}`` of each object's views.
+        queries: queries per object per epoch.
+        seed: the view-selection seed.
+
+    Example:
+        >>> ds = QueriesPerObject(list(range(10)), {1: [0, 1, 2, 3], 2: [4, 5, 6, 7, 8, 9]}, queries=2)
+        >>> len(ds), ds[0] < 4, ds[1] < 4, ds[2] >= 4
+        (4, True, True, True)
+    """
+
+    def __init__(self, dataset: Dataset, groups: dict[int, "np.ndarray | list[int]"], queries: int = 10,
+                 seed: int = 0) -> None:
+        if isinstance(queries, bool) or not isinstance(queries, int) or queries < 1:
+            raise ValueError(f"queries: expected an int >= 1, got {queries!r}")
+        if not groups or any(len(v) == 0 for v in groups.values()):
+            raise ValueError("groups: expected a non-empty {obj_id: non-empty view indices} mapping")
+        self.dataset = dataset
+        self.objs = sorted(int(o) for o in groups)
+        self.groups = {int(o): np.asarray(v, dtype=np.int64) for o, v in groups.items()}
+        self.queries = int(queries)
+        self.seed = int(seed)
+        self.epoch = 0
+        self._table: dict[int, np.ndarray] = {}
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        self._table = {}
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.objs) * self.queries
+
+    def view_index(self, j: int) -> int:
+        """The index into ``dataset`` of item ``j`` in the current epoch."""
+        if not 0 <= j < len(self):
+            raise IndexError(f"index {j} out of range [0, {len(self)})")
+        obj = self.objs[j // self.queries]
+        if obj not in self._table:
+            g = self.groups[obj]
+            rng = np.random.default_rng([self.seed, self.epoch, obj])
+            self._table[obj] = g[rng.permutation(len(g))[: self.queries]] if len(g) >= self.queries else \
+                g[rng.integers(0, len(g), self.queries)]
+        return int(self._table[obj][j % self.queries])
+
+    def __getitem__(self, j: int):
+        return self.dataset[self.view_index(j)]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from posematcher.train import ResumableDistributedSampler, SeededDataset
+from posematcher.train import QueriesPerObject, ResumableDistributedSampler, SeededDataset
 from tests.train.toy import ToyDataset
 
 
@@ -63,3 +63,50 @@ class TestSeededDataset:
         assert not torch.equal(x, ds[(1, 3)]["x"])
         assert not torch.equal(x, SeededDataset(ToyDataset(8), seed=6)[(0, 3)]["x"])
         assert torch.equal(ds[3]["x"], x)  # a plain index is epoch 0
+
+
+class _EpochAware:
+    def __init__(self, n):
+        self.n, self.epoch = n, 0
+
+    def __len__(self):
+        return self.n
+
+    def set_epoch(self, e):
+        self.epoch = e
+
+    def __getitem__(self, i):
+        return (self.epoch, i)
+
+
+class TestQueriesPerObject:
+    def test_queries_per_object_and_epochs(self):
+        groups = {3: list(range(0, 20)), 7: list(range(20, 25)), 9: [25, 26]}
+        ds = QueriesPerObject(_EpochAware(27), groups, queries=4, seed=1)
+        assert len(ds) == 12
+        seen = {}
+        for e in range(3):
+            ds.set_epoch(e)
+            items = [ds[j] for j in range(12)]
+            assert all(ep == e for ep, _ in items)  # forwarded to the view dataset
+            idx = [i for _, i in items]
+            assert all(i in groups[3] for i in idx[:4]) and len(set(idx[:4])) == 4
+            assert all(i in groups[7] for i in idx[4:8]) and len(set(idx[4:8])) == 4
+            assert all(i in groups[9] for i in idx[8:])  # 2 views, 4 queries: with replacement
+            seen[e] = idx
+        assert seen[0] != seen[1]
+        ds.set_epoch(0)
+        assert [ds[j][1] for j in range(12)] == seen[0]
+
+    def test_through_seeded_dataset(self):
+        base = _EpochAware(10)
+        ds = SeededDataset(QueriesPerObject(base, {1: range(5), 2: range(5, 10)}, queries=3), seed=0)
+        assert ds[(4, 0)][0] == 4 and base.epoch == 4
+
+    def test_exceptions(self):
+        with pytest.raises(ValueError, match="queries"):
+            QueriesPerObject([0], {1: [0]}, queries=0)
+        with pytest.raises(ValueError, match="groups"):
+            QueriesPerObject([0], {1: []}, queries=1)
+        with pytest.raises(IndexError):
+            QueriesPerObject([0], {1: [0]}, queries=1)[1]
