@@ -17,8 +17,7 @@ namespace py = pybind11;
 // ==== end section: topk_prune ====
 
 // ==== section: pose_metrics (csrc/pose_metrics.h) ====
-#include <pybind11/stl.h>
-
+#include <algorithm>
 #include <limits>
 #include <memory>
 #include <vector>

@@ -19,7 +19,8 @@
 // for that pose.  Queries are searched 8 (16 with AVX-512) at a time, one SIMD lane each: consecutive model
 // points in tree order (spatially compact), mapped into the model frame, descend the tree together; a node is
 // entered when its box could improve any lane's bound, a leaf reached is scanned for all lanes at once.  Each
-// bound starts at the distance from the query to the point's own estimate-posed copy.
+// bound starts at the distance from the query to the point's own estimate-posed copy.  Coordinates so large that
+// squared distances overflow (|x| > ~1e150) give +inf errors, never a crash.
 //
 // Threading: OpenMP over (pose, chunk of points) tasks; partial sums are reduced in a fixed order, so results
 // are bit-identical for every thread count.  Entry points never touch Python objects (callable without the GIL);
