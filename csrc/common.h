@@ -1,6 +1,6 @@
 // Shared helpers of the posematcher kernels: argument validation at the binding and thread control.
 //
-// Input policy (every binding follows it; tests/test_fuzz_bindings.py checks it):
+// Input policy (every binding follows it; the Fuzz classes of tests/ops/test_<op>.py check it):
 //   * an argument that is not a NumPy array, or has a non-floating dtype, or a dtype other than the
 //     call's dtype (float32 or float64, set by the first tensor argument)     -> TypeError
 //   * wrong ndim, mismatched dimension, zero-size where not allowed, non-C-contiguous -> ValueError
