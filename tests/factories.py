@@ -75,3 +75,73 @@ def pose_inputs(K: int, P: int, seed: int = 0, noise_deg: float = 10.0, noise_mm
     R_est = dR @ R_gt
     t_est = t_gt + rng.normal(size=(K, 3)) * noise_mm
     return pts, R_est, t_est, R_gt, t_gt
+
+
+# ---- model (tests/model, bench/bm_model.py) ---------------------------------------------------------------------
+
+def tiny_model_config(**parts):
+    """A tiny PoseMatcherConfig for fast tests (backbone 8/8/16/32, 2 heads, 3 layers, fine matcher and refiner
+    on, refiner set of 16; coarse threshold 0 so that a random network has mutual-NN matches).  ``parts`` replace whole sub-configs or fields of them, e.g.
+    ``tiny_model_config(transformer={"layer_type": "onepose"})``."""
+    import dataclasses
+
+    from posematcher.model.config import (BackboneConfig, CoarseConfig, FineConfig, PoseMatcherConfig,
+                                          RefinerConfig, TransformerConfig)
+
+    cfg = PoseMatcherConfig(
+        name="tiny",
+        backbone=BackboneConfig(initial_dim=8, block_dims=(8, 16, 32)),
+        transformer=TransformerConfig(nhead=2, pe3d_hidden=(8, 16)),
+        coarse=CoarseConfig(threshold=0.0),
+        fine=FineConfig(enabled=True, nhead=2),
+        refiner=RefinerConfig(num_matches=16, nhead=2, cnn_channels=8, hidden=16, zoom_bins=10),
+    )
+    for k, v in parts.items():
+        sub = getattr(cfg, k)
+        cfg = dataclasses.replace(cfg, **{k: dataclasses.replace(sub, **v) if isinstance(v, dict) else v})
+    return cfg
+
+
+def model_batch(B: int = 2, H: int = 64, W: int = 64, T: int = 2, Mt: int = 32, seed: int = 0,
+                p_valid: float = 0.8, gt: bool = True) -> dict:
+    """A synthetic training batch (docs/batch_format.md): random template crops/keypoints, object points in a
+    100 mm box, a random pose ~600 mm away, and ground truth consistent with it: ``gt_kpts`` = projections,
+    ``gt_visible`` = inside the crop (and a random 70%), ``gt_match[cell]`` = the valid visible point projecting
+    nearest to the cell centre within 8 px (else -1), ``R_init, t_init`` = the pose with a few-mm/few-% shift."""
+    g = torch.Generator().manual_seed(seed)
+    M = T * Mt
+    f = 1.2 * W
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]]).expand(B, 3, 3).clone()
+    R = torch.from_numpy(random_rotations(B, seed)).float()
+    t = torch.cat([torch.randn(B, 2, generator=g) * 10, 600 + torch.randn(B, 1, generator=g) * 20], dim=1)
+    pts = (torch.rand(B, T, Mt, 3, generator=g) - 0.5) * 100
+    mask = torch.rand(B, T, Mt, generator=g) < p_valid
+    mask[:, :, 0] = True
+    batch = {
+        "image": torch.rand(B, 3, H, W, generator=g),
+        "K": K,
+        "template_images": torch.rand(B, T, 3, H, W, generator=g),
+        "template_kpts": torch.rand(B, T, Mt, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0]),
+        "template_pts3d": pts,
+        "template_mask": mask,
+    }
+    if not gt:
+        return batch
+    flat = pts.reshape(B, M, 3)
+    cam = torch.einsum("bij,bmj->bmi", R, flat) + t[:, None]
+    uvw = torch.einsum("bij,bmj->bmi", K, cam)
+    uv = uvw[..., :2] / uvw[..., 2:]
+    inside = (uv[..., 0] > -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < H - 0.5)
+    vis = inside & (torch.rand(B, M, generator=g) < 0.7) & mask.reshape(B, M)
+    hc, wc = H // 8, W // 8
+    yy, xx = torch.meshgrid(torch.arange(hc) * 8 + 3.5, torch.arange(wc) * 8 + 3.5, indexing="ij")
+    cells = torch.stack([xx.reshape(-1), yy.reshape(-1)], -1)  # [Nc, 2]
+    d = torch.cdist(cells[None].expand(B, -1, -1), uv)  # [B, Nc, M]
+    d = d.masked_fill(~vis[:, None, :], float("inf"))
+    dmin, arg = d.min(dim=2)
+    gt_match = torch.where(dmin < 8.0, arg, torch.full_like(arg, -1))
+    t_init = t + torch.cat([torch.randn(B, 2, generator=g) * 3, torch.zeros(B, 1)], 1)
+    t_init = t_init * torch.cat([torch.ones(B, 2), 1 + 0.03 * torch.randn(B, 1, generator=g)], 1)
+    batch.update(R=R, t=t, gt_match=gt_match, gt_kpts=uv, gt_visible=vis, R_init=R.clone(), t_init=t_init,
+                 diameter=torch.full((B,), 100.0 * 3 ** 0.5), obj_id=torch.arange(B))
+    return batch

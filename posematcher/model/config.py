@@ -1,0 +1,305 @@
+"""Typed, frozen configuration of the PoseMatcher network, with the ``paper`` and ``cpu_small`` presets.
+
+Configs are never mutated: derive a variant with :func:`dataclasses.replace` (nested), e.g.::
+
+    cfg = PoseMatcherConfig.preset("cpu_small")
+    cfg = dataclasses.replace(cfg, refiner=dataclasses.replace(cfg.refiner, enabled=False))
+
+They round-trip through JSON (:meth:`PoseMatcherConfig.to_json` / :meth:`PoseMatcherConfig.from_json`).
+
+Presets (measured on this machine's 2-core Xeon with AMX, torch 2.13 CPU, fp32, eval mode, ``torch.no_grad``,
+query crop 256x256, precomputed template of 16384 points pruned 16384 -> 8192 -> 4096, forward = backbone +
+IO-Layers + coarse matching, then ``refine`` = 3D refinement of the top-512 matches; median of 5 after a warm-up;
+torch-reference ops):
+
+========== ============ ======================== ========================
+preset     parameters   forward 256x256, 1 thr   forward 256x256, 2 thr
+========== ============ ======================== ========================
+paper      11,582,166   see ``bench/bm_model.py`` see ``bench/bm_model.py``
+cpu_small   1,453,606   see ``bench/bm_model.py`` see ``bench/bm_model.py``
+========== ============ ======================== ========================
+
+(the exact timings are in the model report / ``python bench/run_all.py --only bm_model``; the parameter counts
+are checked by ``tests/model/test_config.py``.)
+
+* ``paper``: the paper's numbers.  Backbone = LoFTR's ResNetFPN_8_2 (initial 128, blocks 128/196/256, coarse
+  256 channels at 1/8, fine 128 at 1/2), RGB; 3 IO-Layers, 8 heads, pruning to 50% after each of the first two
+  layers (16k -> 8k -> 4k at test time); dual softmax with temperature 0.1 on cosine similarity, threshold
+  0.1; 3D refinement of the top 512 matches with a 5x5 fine window, zoom as the expectation over K = 100
+  classes.  2D (LoFTR) fine refinement off: the paper's best model replaces it by 3D refinement (Table 2).
+* ``cpu_small``: sized to train on two CPU cores in hours at 192-256 px crops: backbone 32/32/64/96 (coarse 96,
+  fine 32), 3 IO-Layers with 4 heads, refiner CNN with 32 channels.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["BackboneConfig", "TransformerConfig", "CoarseConfig", "FineConfig", "RefinerConfig",
+           "PoseMatcherConfig", "PRESETS", "LAYER_TYPES"]
+
+LAYER_TYPES = ("io", "onepose")
+_SCALES = ("sqrt_dim", "cosine")
+
+
+def _check_int(name: str, v: Any, lo: int = 1) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
+
+
+def _check_float(name: str, v: Any, lo: float, hi: float, lo_open: bool = True) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo < v if lo_open else lo <= v) or v > hi:
+        raise ValueError(f"{name}: expected a float in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """ResNetFPN_8_2 (LoFTR).  Coarse map (1/8) has ``block_dims[2]`` channels, fine map (1/2) ``block_dims[0]``.
+
+    Attributes:
+        initial_dim: channels of the stride-2 7x7 stem.
+        block_dims: widths of the three residual stages (strides 1/2, 1/4, 1/8).
+        grayscale: 1-channel input (RGB inputs are converted with ITU-R 601 luma weights inside the model).
+    """
+    initial_dim: int = 128
+    block_dims: tuple[int, int, int] = (128, 196, 256)
+    grayscale: bool = False
+
+    def __post_init__(self) -> None:
+        _check_int("backbone.initial_dim", self.initial_dim)
+        if len(self.block_dims) != 3:
+            raise ValueError(f"backbone.block_dims: expected 3 ints, got {self.block_dims!r}")
+        for d in self.block_dims:
+            _check_int("backbone.block_dims[*]", d)
+
+    @property
+    def coarse_dim(self) -> int:
+        return self.block_dims[2]
+
+    @property
+    def fine_dim(self) -> int:
+        return self.block_dims[0]
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """The coarse attention stack with object pruning.
+
+    Attributes:
+        layer_type: ``"io"`` (IO-Layers, the paper) or ``"onepose"`` (shared-weight self+cross, the ablation).
+        n_layers: number of layers (the paper uses 3).
+        nhead: attention heads (``coarse_dim`` must be divisible by it).
+        prune_keep: one entry per layer but the last: after layer ``l`` keep ``prune_keep[l]`` of the object
+            points (float fraction in (0, 1] or int count, :func:`posematcher.ops.num_kept`).
+        prune_keep_gt: training only, when the batch has ``gt_match``: points that are the ground-truth match of
+            some query cell are kept first ("if not enough matches during training, we pad the point cloud
+            with ground-truth matches"), so the coarse loss keeps its positives.
+        pe3d_hidden: hidden widths of the 3-layer MLP of the 3D positional encoding.
+    """
+    layer_type: str = "io"
+    n_layers: int = 3
+    nhead: int = 8
+    prune_keep: tuple[float | int, ...] = (0.5, 0.5)
+    prune_keep_gt: bool = True
+    pe3d_hidden: tuple[int, int] = (64, 128)
+
+    def __post_init__(self) -> None:
+        if self.layer_type not in LAYER_TYPES:
+            raise ValueError(f"transformer.layer_type: expected one of {LAYER_TYPES}, got {self.layer_type!r}")
+        _check_int("transformer.n_layers", self.n_layers)
+        _check_int("transformer.nhead", self.nhead)
+        if len(self.prune_keep) != self.n_layers - 1:
+            raise ValueError(f"transformer.prune_keep: expected n_layers - 1 = {self.n_layers - 1} entries, "
+                             f"got {self.prune_keep!r}")
+        from ..ops import num_kept
+
+        for k in self.prune_keep:
+            num_kept(k, 10)  # raises TypeError/ValueError naming `keep`
+        if len(self.pe3d_hidden) != 2:
+            raise ValueError(f"transformer.pe3d_hidden: expected 2 ints, got {self.pe3d_hidden!r}")
+        for d in self.pe3d_hidden:
+            _check_int("transformer.pe3d_hidden[*]", d)
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    """Dual-softmax coarse matching (:mod:`posematcher.ops.matching`).
+
+    Attributes:
+        temperature: softmax temperature (paper: 0.1).
+        threshold: minimum confidence of a mutual-nearest-neighbour match (paper: theta = 0.1).
+        scale: ``"cosine"`` (paper: cosine similarity) or ``"sqrt_dim"`` (LoFTR).
+    """
+    temperature: float = 0.1
+    threshold: float = 0.1
+    scale: str = "cosine"
+
+    def __post_init__(self) -> None:
+        _check_float("coarse.temperature", self.temperature, 0.0, 1e6)
+        _check_float("coarse.threshold", self.threshold, 0.0, 1.0, lo_open=False)
+        if self.scale not in _SCALES:
+            raise ValueError(f"coarse.scale: expected one of {_SCALES}, got {self.scale!r}")
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    """2D fine refinement (LoFTR's FinePreprocess + FineMatching; one shared-weight self+cross layer).
+
+    Attributes:
+        enabled: run it (the paper's best model does not: 3D refinement replaces it).
+        window: odd window size on the fine (1/2) map (LoFTR: 5).
+        nhead: heads of the fine attention layer (``fine_dim`` must be divisible by it).
+        concat_coarse: merge the coarse (transformer) features into the window features (LoFTR's default).
+    """
+    enabled: bool = False
+    window: int = 5
+    nhead: int = 8
+    concat_coarse: bool = True
+
+    def __post_init__(self) -> None:
+        _check_int("fine.window", self.window, 3)
+        if self.window % 2 == 0:
+            raise ValueError(f"fine.window: expected an odd int >= 3, got {self.window}")
+        _check_int("fine.nhead", self.nhead)
+
+
+@dataclass(frozen=True)
+class RefinerConfig:
+    """3D refinement (:class:`posematcher.model.Refiner3D`).
+
+    Attributes:
+        enabled: build it (``PoseMatcher.refine`` raises if disabled).
+        num_matches: matches refined per sample (top by confidence; paper: 512).
+        pad_gt: training only: pad the refined set with ground-truth matched, visible points when fewer
+            matches pass the threshold (paper: "if not enough matches during training, we pad ...").
+        window: odd fine-window size around each re-projected point.
+        nhead: heads of the refiner's IO-Layer.
+        cnn_channels, hidden: widths of the Patch-PnP style CNN and of its fully connected layers.
+        zoom_bins: K, number of zoom classes (paper: 100).
+        zoom_range: r, the classes are ``linspace(1 - r, 1 + r, K)``.
+    """
+    enabled: bool = True
+    num_matches: int = 512
+    pad_gt: bool = True
+    window: int = 5
+    nhead: int = 8
+    cnn_channels: int = 128
+    hidden: int = 256
+    zoom_bins: int = 100
+    zoom_range: float = 0.25
+
+    def __post_init__(self) -> None:
+        _check_int("refiner.num_matches", self.num_matches)
+        _check_int("refiner.window", self.window, 3)
+        if self.window % 2 == 0:
+            raise ValueError(f"refiner.window: expected an odd int >= 3, got {self.window}")
+        _check_int("refiner.nhead", self.nhead)
+        _check_int("refiner.cnn_channels", self.cnn_channels, 4)
+        _check_int("refiner.hidden", self.hidden)
+        _check_int("refiner.zoom_bins", self.zoom_bins, 2)
+        _check_float("refiner.zoom_range", self.zoom_range, 0.0, 0.99)
+
+
+@dataclass(frozen=True)
+class PoseMatcherConfig:
+    """The whole network.  ``PoseMatcherConfig.preset("paper" | "cpu_small")`` gives the presets."""
+    name: str = "paper"
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    fine: FineConfig = field(default_factory=FineConfig)
+    refiner: RefinerConfig = field(default_factory=RefinerConfig)
+
+    def __post_init__(self) -> None:
+        cc, cf = self.backbone.coarse_dim, self.backbone.fine_dim
+        if cc % self.transformer.nhead:
+            raise ValueError(f"transformer.nhead: coarse_dim {cc} is not divisible by nhead {self.transformer.nhead}")
+        if cc % 4:
+            raise ValueError(f"backbone.block_dims[2]: the 2D sine encoding needs a multiple of 4, got {cc}")
+        if self.fine.enabled and cf % self.fine.nhead:
+            raise ValueError(f"fine.nhead: fine_dim {cf} is not divisible by nhead {self.fine.nhead}")
+        if self.refiner.enabled and cf % self.refiner.nhead:
+            raise ValueError(f"refiner.nhead: fine_dim {cf} is not divisible by nhead {self.refiner.nhead}")
+
+    # ---- presets -------------------------------------------------------------------------------------------
+    @staticmethod
+    def preset(name: str) -> "PoseMatcherConfig":
+        if name not in PRESETS:
+            raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {name!r}")
+        return PRESETS[name]()
+
+    # ---- (de)serialisation ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        def conv(v):
+            if isinstance(v, tuple):
+                return [conv(x) for x in v]
+            if dataclasses.is_dataclass(v):
+                return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            return v
+        return conv(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PoseMatcherConfig":
+        return _from_dict(cls, d, "config")
+
+    def to_json(self, path: str | Path | None = None, indent: int = 1) -> str:
+        """The JSON text; also written to ``path`` when given."""
+        s = json.dumps(self.to_dict(), indent=indent)
+        if path is not None:
+            Path(path).write_text(s + "\n")
+        return s
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "PoseMatcherConfig":
+        """From a JSON string or a path to a JSON file."""
+        s = str(text_or_path)
+        if not s.lstrip().startswith("{"):
+            s = Path(s).read_text()
+        try:
+            d = json.loads(s)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"text_or_path: not valid JSON ({exc})") from None
+        return cls.from_dict(d)
+
+
+def _from_dict(cls, d: Any, where: str):
+    if not isinstance(d, dict):
+        raise TypeError(f"{where}: expected a JSON object for {cls.__name__}, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)} for {cls.__name__} (expected {sorted(names)})")
+    kw = {}
+    for k, v in d.items():
+        t = hints[k]
+        if dataclasses.is_dataclass(t):
+            kw[k] = _from_dict(t, v, f"{where}.{k}")
+        elif typing.get_origin(t) is tuple:
+            if not isinstance(v, (list, tuple)):
+                raise TypeError(f"{where}.{k}: expected a list, got {type(v).__name__}")
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return cls(**kw)
+
+
+def _paper() -> PoseMatcherConfig:
+    return PoseMatcherConfig(name="paper")
+
+
+def _cpu_small() -> PoseMatcherConfig:
+    return PoseMatcherConfig(
+        name="cpu_small",
+        backbone=BackboneConfig(initial_dim=32, block_dims=(32, 64, 96)),
+        transformer=TransformerConfig(nhead=4, pe3d_hidden=(32, 64)),
+        fine=FineConfig(nhead=4),
+        refiner=RefinerConfig(nhead=4, cnn_channels=32, hidden=128),
+    )
+
+
+PRESETS = {"paper": _paper, "cpu_small": _cpu_small}
