@@ -46,10 +46,12 @@ class CoarseMatcher(nn.Module):
     def obj_score(self, feat_i: torch.Tensor, feat_o: torch.Tensor, mask_i: torch.Tensor | None = None,
                   mask_o: torch.Tensor | None = None, dense: bool | None = None) -> torch.Tensor:
         """Pruning score ``[B, M]`` = confidence summed over the image tokens (no gradient): the column sums
-        of the dense P when ``dense`` (default: training), the streaming kernel's ``obj_score`` otherwise."""
+        of the dense P when ``dense`` (default: training) or when the C++ core is not in use (the pure-torch
+        path: same values, without the reference matcher's argmaxes), the streaming kernel's ``obj_score``
+        otherwise."""
         dense = self.training if dense is None else dense
         with torch.no_grad():
-            if dense:
+            if dense or self.backend == "torch" or not ops.HAS_CORE:
                 P = run_fp32(ops.dual_softmax_dense, feat_i.detach(), feat_o.detach(), self.temperature, mask_i,
                              mask_o, scale=self.scale)
                 return P.sum(dim=1)

@@ -358,10 +358,11 @@ class PoseMatcher(nn.Module):
         prune_idx = []
         L = len(self.layers)
         for li, layer in enumerate(self.layers):
-            x_i, x_o = layer(x_i, x_o, None, m_cur)
+            mo = None if bool(m_cur.all()) else m_cur  # no mask = the ops' unmasked fast path
+            x_i, x_o = layer(x_i, x_o, None, mo)
             if li == L - 1:
                 break
-            score = self.coarse_matcher.obj_score(x_i, x_o, None, m_cur, dense=dense).float()
+            score = self.coarse_matcher.obj_score(x_i, x_o, None, mo, dense=dense).float()
             score = score.masked_fill(~m_cur, float("-inf"))
             if use_gt_prune:
                 score = torch.where(gt_hit.gather(1, idx) & m_cur, score + _GT_BONUS, score)
@@ -370,7 +371,7 @@ class PoseMatcher(nn.Module):
             idx, m_cur = idx.gather(1, sel), m_cur.gather(1, sel)
             prune_idx.append(idx)
 
-        cm = self.coarse_matcher(x_i, x_o, None, m_cur, dense=dense)
+        cm = self.coarse_matcher(x_i, x_o, None, None if bool(m_cur.all()) else m_cur, dense=dense)
         m = cm["matches"]
         centers = cell_centers(hc, wc, stride, pts.device, torch.float32)  # [Nc, 2]
         match_o = idx[m.batch, m.idx_o]

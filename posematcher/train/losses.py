@@ -82,9 +82,10 @@ def focal_loss(conf: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | N
     conf = conf.float().clamp(1e-6, 1 - 1e-6)
     pos = target if valid is None else target & valid
     neg = ~target if valid is None else ~target & valid
-    zero = conf.sum() * 0.0
-    lp = (-alpha * (1 - conf[pos]).pow(gamma) * conf[pos].log()).mean() if pos.any() else zero
-    ln = (-alpha * conf[neg].pow(gamma) * (1 - conf[neg]).log()).mean() if neg.any() else zero
+    # masked sums rather than boolean indexing: no nonzero() over the N x M matrix
+    pos_f, neg_f = pos.to(conf.dtype), neg.to(conf.dtype)
+    lp = (-alpha * (1 - conf).pow(gamma) * conf.log() * pos_f).sum() / pos_f.sum().clamp(min=1.0)
+    ln = (-alpha * conf.pow(gamma) * torch.log1p(-conf) * neg_f).sum() / neg_f.sum().clamp(min=1.0)
     return pos_weight * lp + neg_weight * ln
 
 
