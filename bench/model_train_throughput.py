@@ -2,7 +2,7 @@
 """Training throughput of a PoseMatcher preset: forward + loss + backward samples/s, fp32 vs CPU autocast
 bfloat16 with a channels_last model, on synthetic batches (tests/factories.model_batch: two templates of
 ``--points`` points each, all losses active).  The two modes are interleaved (``--rounds``) and the median
-step time per mode reported, so load from other processes hits both alike.
+and the minimum step time per mode reported, so load from other processes hits both alike.
 
     PYTHONPATH=. python bench/model_train_throughput.py [--preset cpu_small] [--batch 4] [--size 192]
         [--points 2048] [--threads 2] [--steps 3] [--rounds 3]
@@ -60,11 +60,12 @@ def main(argv=None) -> int:
             times[name] += [step(bf16) for _ in range(args.steps)]
     print(f"# {args.preset}, batch {args.batch}, {args.size}x{args.size}, 2 x {args.points} template points, "
           f"{args.threads} threads, torch {torch.__version__}")
-    base = None
+    base = best = None
     for name, ts in times.items():
-        med = statistics.median(ts)
-        base = base or med
-        print(f"{name:20s} step {med * 1e3:8.1f} ms  {args.batch / med:6.2f} samples/s  x{base / med:.2f}")
+        med, lo = statistics.median(ts), min(ts)
+        base, best = base or med, best or lo
+        print(f"{name:20s} step median {med * 1e3:8.1f} ms ({args.batch / med:5.2f} samples/s, x{base / med:.2f})"
+              f"  min {lo * 1e3:8.1f} ms ({args.batch / lo:5.2f} samples/s, x{best / lo:.2f})")
     return 0
 
 
