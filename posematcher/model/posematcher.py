@@ -1,7 +1,6 @@
 """PoseMatcher: one-shot object-image matching with IO-Layers, pruning and 3D refinement (Castro & Kim 2023)."""
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -10,6 +9,7 @@ import torch
 import torch.nn as nn
 
 from .. import ops
+from ..ops._validate import check_tensor
 from ._utils import backend_of, cell_centers, run_fp32, sample_points
 from .backbone import ResNetFPN
 from .coarse_matcher import CoarseMatcher
@@ -30,13 +30,8 @@ _GT_BONUS = 10.0  # added to the pruning score of GT-matched points (scores are 
 
 
 def _tensor(data: Mapping, key: str, shape: str, ndim: int, dtype: str = "float") -> torch.Tensor:
-    x = data[key]
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{key}: expected a torch.Tensor of shape {shape}, got {type(x).__name__}")
-    if x.dim() != ndim:
-        raise ValueError(f"{key}: expected shape {shape} ({ndim} dims), got {list(x.shape)}")
-    if dtype == "float" and not x.is_floating_point():
-        raise TypeError(f"{key}: expected a floating-point tensor of shape {shape}, got dtype {x.dtype}")
+    """``data[key]`` checked by :func:`posematcher.ops._validate.check_tensor`, plus bool/int64 dtypes."""
+    x = check_tensor(data[key], key, shape, ndim, floating=dtype == "float")
     if dtype == "bool" and x.dtype != torch.bool:
         raise TypeError(f"{key}: expected a bool tensor (True = valid) of shape {shape}, got dtype {x.dtype}")
     if dtype == "long" and x.dtype != torch.int64:
@@ -75,7 +70,8 @@ class PoseMatcher(nn.Module):
       refiner), ``obj_pts3d [B, M, 3]``, optional ``obj_mask [B, M]`` bool.
     * training options: ``gt_match`` int64 ``[B, Nc]`` (``transformer.prune_keep_gt``, the fine matcher's
       ground-truth padding and ``refiner.pad_gt``), ``gt_visible [B, M]`` (refiner padding);
-      ``K [B, 3, 3]``, ``R_init [B, 3, 3]``, ``t_init [B, 3]``: run the 3D refinement in ``forward``.
+      ``K [B, 3, 3]``, ``R_init [B, 3, 3]``, ``t_init [B, 3]``: run the 3D refinement in ``forward`` (ignored
+      when the refiner is disabled).
 
     Output keys (``Nc = H/8 * W/8``; ``M_L`` points left after pruning; ``Km`` matches; indices into the ``M``
     object points of the input are "original" indices):
@@ -212,8 +208,9 @@ class PoseMatcher(nn.Module):
         c = x.shape[-3]
         ok = (1, 3) if self.config.backbone.grayscale else (3,)
         if c not in ok:
-            raise ValueError(f"{key}: expected {' or '.join(map(str, ok))} channels (RGB{' or gray' if len(ok) > 1 else ''}) "
-                             f"in shape {shape}, got {c} channels in {list(x.shape)}")
+            kind = "RGB or gray" if len(ok) > 1 else "RGB"
+            raise ValueError(f"{key}: expected {' or '.join(map(str, ok))} channels ({kind}) in shape {shape}, got "
+                             f"{c} channels in {list(x.shape)}")
         h, w = x.shape[-2:]
         if h < 8 or w < 8 or h % 8 or w % 8:
             raise ValueError(f"{key}: expected height and width divisible by 8 (coarse stride), got {h} x {w}")

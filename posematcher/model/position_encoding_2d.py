@@ -32,7 +32,8 @@ class PositionEncodingSine2D(nn.Module):
     def encoding(self, h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
         """The encoding ``[1, C, h, w]``."""
         c = self.d_model
-        div = torch.exp(torch.arange(0, c // 2, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / (c // 2)))
+        k = torch.arange(0, c // 2, 2, device=device, dtype=torch.float32)
+        div = torch.exp(k * (-math.log(10000.0) / (c // 2)))
         y = torch.arange(1, h + 1, device=device, dtype=torch.float32)[None, :, None] * div[:, None, None]
         x = torch.arange(1, w + 1, device=device, dtype=torch.float32)[None, None, :] * div[:, None, None]
         pe = torch.empty(c, h, w, device=device, dtype=torch.float32)

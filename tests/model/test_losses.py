@@ -74,7 +74,8 @@ class TestPoseMatcherLoss:
         batch = model_batch(B=2)
         out = model(batch)
         losses = PoseMatcherLoss()(out, batch)
-        total = losses["loss_c"] + losses["loss_f2d"] + losses["loss_f3d"] + 100 * (losses["loss_z"] + losses["loss_2d"])
+        total = (losses["loss_c"] + losses["loss_f2d"] + losses["loss_f3d"]
+                 + 100 * (losses["loss_z"] + losses["loss_2d"]))
         torch.testing.assert_close(losses["loss"].detach(), total)
         dT, dz = refinement_targets(batch["R_init"], batch["t_init"], batch["R"], batch["t"], batch["K"], (64, 64))
         lz, l2d = refinement_l1_losses(out["dT"], out["dz"], dT, dz)

@@ -19,10 +19,12 @@ def precomputed(model: PoseMatcher, batch: dict) -> dict:
     """The batch with its templates replaced by precomputed obj_* keys (as a Template would store them)."""
     B, T, Mt = batch["template_kpts"].shape[:3]
     with torch.no_grad():
-        f = model.extract_template_features(batch["template_images"].flatten(0, 1), batch["template_kpts"].flatten(0, 1))
+        f = model.extract_template_features(batch["template_images"].flatten(0, 1),
+                                            batch["template_kpts"].flatten(0, 1))
     d = {k: v for k, v in batch.items() if not k.startswith("template_")}
     d.update(obj_feat_c=f["feat_c"].reshape(B, T * Mt, -1), obj_feat_f=f["feat_f"].reshape(B, T * Mt, -1),
-             obj_pts3d=batch["template_pts3d"].reshape(B, T * Mt, 3), obj_mask=batch["template_mask"].reshape(B, T * Mt))
+             obj_pts3d=batch["template_pts3d"].reshape(B, T * Mt, 3),
+             obj_mask=batch["template_mask"].reshape(B, T * Mt))
     return d
 
 

@@ -38,8 +38,8 @@ class TestParametrisation:
 
     def test_identity(self):
         _, R, t, _, _ = (torch.from_numpy(a) for a in pose_inputs(4, 10))
-        _, t2 = apply_refinement(R, t, _K(4), torch.zeros(4, 2, dtype=torch.float64), torch.ones(4, dtype=torch.float64),
-                                 (64, 64))
+        zero, one = torch.zeros(4, 2, dtype=torch.float64), torch.ones(4, dtype=torch.float64)
+        _, t2 = apply_refinement(R, t, _K(4), zero, one, (64, 64))
         torch.testing.assert_close(t2, t)
 
     def test_differentiable(self):
