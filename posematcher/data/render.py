@@ -1,8 +1,9 @@
 """Offscreen OpenGL renderer (moderngl over EGL; headless Mesa works) in the OpenCV camera convention.
 
 ``Renderer.render(obj, K, R, t, light)`` returns RGB uint8 [H, W, 3], depth float32 [H, W] (camera z in mm, 0 where
-empty) and mask bool [H, W]. One GL context per process, created lazily and reused across frames (a forked
-DataLoader worker creates its own on first use); object meshes and textures stay on the GPU in a small LRU cache.
+empty) and mask bool [H, W]. One GL context per process, created lazily and reused across frames (a DataLoader
+worker creates its own on first use; EGL does not survive ``fork`` after the parent made a context, which is
+refused with a clear error: use ``spawn`` workers then); object meshes and textures stay on the GPU in a small LRU cache.
 The projection maps pixel centres exactly: the pixel at column u, row v samples the ray of (u, v) through ``K``.
 No anti-aliasing, so mask, depth and colour agree pixel by pixel.
 
@@ -156,9 +157,16 @@ _CTX: dict = {}
 
 
 def gl_context():
-    """The process's moderngl EGL context (created on first use; a forked child creates its own).
-    Raises RuntimeError with the apt hint when EGL is unavailable."""
+    """The process's moderngl EGL context (created on first use, then reused).
+    Raises RuntimeError with the apt hint when EGL is unavailable, and in a child forked after its parent
+    created a context (EGL is not fork-safe: use spawn)."""
     pid = os.getpid()
+    if _CTX.get("pid") is not None and _CTX["pid"] != pid:
+        # Mesa/EGL is not fork-safe: a child of a process that created a context hangs creating its own.
+        raise RuntimeError("posematcher.data.render: this process was forked after its parent created a GL "
+                           "context; EGL contexts do not survive fork. Render in the child only (create no "
+                           "Renderer before forking), or start workers with the 'spawn' or 'forkserver' method "
+                           "(DataLoader(multiprocessing_context='spawn'))")
     if _CTX.get("pid") != pid:
         try:
             import moderngl

@@ -135,10 +135,14 @@ def material_texture(rng: np.random.Generator, size: int = 256,
                      materials: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """A random material image, randomly cropped, rotated by a multiple of 90 degrees and hue/saturation shifted.
     Falls back to noise when no material image is installed."""
-    mats = load_material_images() if materials is None else materials
-    if not mats:
+    if materials is None:   # decode only the image drawn (cached), not every installed one
+        paths = material_image_paths()
+        imgs = load_material_images((paths[int(rng.integers(0, len(paths)))],)) if paths else ()
+    else:
+        imgs = tuple(materials)[int(rng.integers(0, len(materials))):][:1] if len(materials) else ()
+    if not imgs:
         return noise_texture(rng, size)
-    img = mats[int(rng.integers(0, len(mats)))]
+    img = imgs[0]
     h, w = img.shape[:2]
     cs = int(rng.uniform(0.4, 1.0) * min(h, w))
     y0, x0 = int(rng.integers(0, h - cs + 1)), int(rng.integers(0, w - cs + 1))

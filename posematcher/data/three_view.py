@@ -407,7 +407,9 @@ class ThreeViewDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])
         qi, pi, ni, _ = self.sample_indices(index, rng)
         views = [self.instances[k] for k in (qi, pi, ni)]
-        Rc = random_rotation(rng) if (cfg.augment and cfg.canonical_change) else np.eye(3)
+        Rc = random_rotation(rng)    # always drawn, so that switching the change off leaves the rest identical
+        if not (cfg.augment and cfg.canonical_change):
+            Rc = np.eye(3)
         Rs = apply_canonical_change(Rc, [v.R for v in views])
         diameter = self.diameters[views[0].obj_id]
 
