@@ -372,10 +372,12 @@ class BackgroundSampler:
             hsv[..., 0] = (hsv[..., 0] + int(rng.integers(0, 180))) % 180
             out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
         elif kind == "noise":
-            t = value_noise(rng, height, width, octaves=int(rng.integers(3, 8)), base=int(rng.integers(2, 12)))
+            h2, w2 = (height + 1) // 2, (width + 1) // 2    # at half resolution (smooth anyway), then upsampled
+            t = value_noise(rng, h2, w2, octaves=int(rng.integers(3, 8)), base=int(rng.integers(2, 12)))
             cols = rng.uniform(0, 1, size=(int(rng.integers(2, 5)), 3))
             xs = np.linspace(0, 1, len(cols))
             out = (np.stack([np.interp(t, xs, cols[:, c]) for c in range(3)], -1) * 255).astype(np.uint8)
+            out = cv2.resize(out, (width, height), interpolation=cv2.INTER_LINEAR)
         elif kind == "pattern":
             mats = [x for x in (self.material(int(rng.integers(0, len(self.materials)))),) if x is not None] \
                 if self.materials else []
