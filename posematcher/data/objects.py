@@ -346,9 +346,12 @@ def load_mesh(path: str | Path, *, name: str | None = None, unit_scale=1.0, sour
 
 
 def load_object(ref: ObjectRef) -> ObjectModel:
-    """Loads an :class:`ObjectRef` of the library."""
-    return load_mesh(ref.path, name=ref.name, unit_scale=ref.unit_scale, source=ref.source,
-                     texture_path=ref.texture_path, strict_texture=ref.strict_texture)
+    """Loads an :class:`ObjectRef` of the library. The HOPE scans must come with their real texture."""
+    obj = load_mesh(ref.path, name=ref.name, unit_scale=ref.unit_scale, source=ref.source,
+                    texture_path=ref.texture_path, strict_texture=ref.strict_texture)
+    if ref.source == "hope" and obj.texture_mode != "uv":
+        raise ValueError(f"{ref.name}: the scan's texture did not load ({ref.path}); the HOPE benchmark needs it")
+    return obj
 
 
 # --------------------------------------------------------------------------------------------------- discovery

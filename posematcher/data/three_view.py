@@ -288,7 +288,7 @@ class ThreeViewConfig:
     min_visib_fract: float = 0.3                     # instances usable as query or template
     min_px: int = 256
     match_tol_px: float = 4.0                        # gt_match tolerance, query-crop pixels (at the cell's depth)
-    visib_tol_mm: float = 1.0                        # depth-test tolerance for gt_visible
+    visib_tol_mm: float = 1.0                        # gt_visible depth test: max(this, 1 % of the diameter)
     dzi_pad: float = 1.5
     dzi_shift: float = 0.25
     dzi_scale: tuple[float, float] = (0.75, 1.25)

@@ -55,3 +55,21 @@ def small_cache(tmp_path_factory, mesh_files, gl) -> Path:
     render_training_set(refs, out, views=100, size=(128, 128), K=K, span_px=(60.0, 100.0), seed=1,
                         rgb_ext=".png", progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def textured_mesh_files(tmp_path_factory) -> list[Path]:
+    """Two small UV-textured OBJ meshes in mm (stand-ins for the textured HOPE scans)."""
+    import trimesh
+    from PIL import Image
+
+    paths = []
+    rng = np.random.default_rng(0)
+    for name, m in (("box", trimesh.creation.box((80.0, 60.0, 40.0))),
+                    ("ball", trimesh.creation.icosphere(subdivisions=2, radius=45.0))):
+        d = tmp_path_factory.mktemp(f"textured_{name}")
+        img = Image.fromarray(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8))
+        m.visual = trimesh.visual.TextureVisuals(uv=rng.random((len(m.vertices), 2)), image=img)
+        m.export(d / f"{name}.obj")
+        paths.append(d / f"{name}.obj")
+    return paths

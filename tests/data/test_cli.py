@@ -71,8 +71,8 @@ class TestBenchmark:
         refs = [ObjectRef(f"hope/{n}", "hope", p, 1.0) for n, p in zip(("butter", "milk"), mesh_files)]
         monkeypatch.setattr(generate, "select", lambda spec: refs)
 
-    def test_layout_detections_and_determinism(self, gl, mesh_files, tmp_path, monkeypatch):
-        self._fake_hope(mesh_files, monkeypatch)
+    def test_layout_detections_and_determinism(self, gl, textured_mesh_files, tmp_path, monkeypatch):
+        self._fake_hope(textured_mesh_files, monkeypatch)
         kw = dict(n_refs=5, n_queries=4, progress=False, objects=["butter", "milk"])
         a = generate.make_hope_benchmark(tmp_path / "a", **kw)
         b = generate.make_hope_benchmark(tmp_path / "b", **kw)
@@ -108,3 +108,8 @@ class TestBenchmark:
             generate.make_hope_benchmark(root, **kw)
         with pytest.raises(ValueError, match="not HOPE objects"):
             generate.make_hope_benchmark(tmp_path / "d", **{**kw, "objects": ["banana"]})
+
+    def test_untextured_scan_is_refused(self, gl, mesh_files, tmp_path, monkeypatch):
+        self._fake_hope(mesh_files, monkeypatch)
+        with pytest.raises(ValueError, match="texture did not load"):
+            generate.make_hope_benchmark(tmp_path, n_refs=2, n_queries=1, progress=False, objects=["butter"])
