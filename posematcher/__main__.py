@@ -1,6 +1,6 @@
-"""``python -m posematcher COMMAND ...`` (see :mod:`posematcher.cli`)."""
+"""``python -m posematcher`` = the ``posematcher`` command line."""
 import sys
 
-from .cli import main
+from posematcher.cli import main
 
 sys.exit(main())
