@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Training throughput (samples/s) of ``posematcher train`` on this machine, and the bf16 accuracy check.
+"""Training throughput (samples/s) of the whole ``posematcher train`` pipeline on this machine (three-view samples
+read from a BOP cache, DataLoader, forward, losses, backward, clipping, AdamW), and the bf16 accuracy check.
+(``bench/model_train_throughput.py`` times the model step alone on synthetic batches.)
 
     python bench/train_throughput.py --data BOP_DIR [--preset cpu_small] [--batch-size 4] [--crop 192]
         [--steps 6] [--rounds 2] [--variants fp32,bf16,fp32-cl,bf16-cl,fp32-w1,bf16-w1,fp32-torch]

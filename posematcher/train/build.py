@@ -90,8 +90,10 @@ def build_datasets(cfg: TrainConfig) -> tuple[Any, Any, ModelPoints | None]:
     return train_set, val_set, points
 
 
-def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: float | None = None) -> dict[str, Any]:
-    """Builds the model, loss and data of ``cfg`` and trains (this process's part under torchrun)."""
+def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: float | None = None,
+                      stop_at_step: int | None = None) -> dict[str, Any]:
+    """Builds the model, loss and data of ``cfg`` and trains (this process's part under torchrun); see
+    :meth:`Trainer.fit` for ``resume``, ``time_limit_s`` and ``stop_at_step``."""
     from ..model import build_model
     from .losses import PoseMatcherLoss
     from .validate import validate_posematcher
@@ -110,7 +112,7 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
 
         trainer = Trainer(cfg, model, train_set, PoseMatcherLoss(), val_set=val_set, validate_fn=validate_fn,
                           dist=info)
-        result = trainer.fit(resume=resume, time_limit_s=time_limit_s)
+        result = trainer.fit(resume=resume, time_limit_s=time_limit_s, stop_at_step=stop_at_step)
         result["rank"] = info.rank
         return result
     finally:

@@ -57,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="set any TrainConfig field (repeatable)")
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after this many minutes (resume later with --resume)")
+    p.add_argument("--stop-at-step", type=int, default=None, metavar="N",
+                   help="checkpoint and stop once step N is done (resume later with --resume)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     p.set_defaults(func=cmd_train)
 
@@ -104,6 +106,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--data: no such directory {str(data)!r} (expected a BOP dataset directory)")
     if args.time_limit is not None and not args.time_limit > 0:
         raise ValueError(f"--time-limit: expected minutes > 0, got {args.time_limit}")
+    if args.stop_at_step is not None and args.stop_at_step < 1:
+        raise ValueError(f"--stop-at-step: expected a step >= 1, got {args.stop_at_step}")
     cfg = config_from_args(args)
     if args.print_config:
         print(cfg.to_json(), end="")
@@ -111,7 +115,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .build import train_from_config
 
     result = train_from_config(cfg, resume=args.resume,
-                               time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit)
+                               time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
+                               stop_at_step=args.stop_at_step)
     if result.get("rank", 0) == 0:
         print(json.dumps(_finite({k: v for k, v in result.items() if k != "rank"})), file=sys.stdout)
     return 0
