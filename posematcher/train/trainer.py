@@ -370,12 +370,20 @@ class Trainer:
         ``time_limit_s`` seconds / on SIGTERM or SIGINT).  ``resume`` continues from the newest checkpoint of
         the run directory.  Returns ``{"step", "epoch", "total_steps", "finished", "val"}``."""
         main = self.dist.is_main
-        if main:
-            self._lock()
         try:
-            start = self._prepare_run_dir(resume) if main else None
-            flag = broadcast_flag(start is not None, self.dist)
-            barrier(self.dist)
+            # rank 0 checks the run directory; its verdict (or error) reaches every rank, so none waits forever
+            verdict: dict[str, Any] = {"resume": False, "error": None}
+            if main:
+                try:
+                    self._lock()
+                    verdict["resume"] = self._prepare_run_dir(resume) is not None
+                except (ValueError, TypeError) as e:
+                    verdict["error"] = [type(e).__name__, str(e)]
+            verdict = all_gather_json(verdict, self.dist)[0]
+            if verdict["error"] is not None:
+                kind, msg = verdict["error"]
+                raise {"RunLockedError": RunLockedError, "TypeError": TypeError}.get(kind, ValueError)(msg)
+            flag = bool(verdict["resume"])
             if flag:
                 path = latest_checkpoint(self.ckpt_dir)
                 if path is None:

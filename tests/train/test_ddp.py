@@ -25,18 +25,15 @@ def _free_port() -> int:
 
 
 class TestDDP:
-    def test_two_processes_gloo(self, tmp_path):
-        cfg = TrainConfig(model="toy", out=str(tmp_path / "ddp"), epochs=2, batch_size=4, progress=False, threads=1,
-                          ckpt_every=3, val_every=1, seed=11, device="cpu")
-        (tmp_path / "ddp").mkdir()
-        cfg.to_json(tmp_path / "cfg.json")
+    @staticmethod
+    def _launch(tmp_path, extra):
         port = str(_free_port())
         procs = []
         for r in range(2):
             env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", RANK=str(r), LOCAL_RANK=str(r),
                        WORLD_SIZE="2", LOCAL_WORLD_SIZE="2", MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
             procs.append(subprocess.Popen([sys.executable, str(SCRIPT), str(tmp_path / "cfg.json"), "--n", "32",
-                                           "--dropout", "0"], env=env, stdout=subprocess.PIPE,
+                                           "--dropout", "0", *extra], env=env, stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True))
         outs = []
         for p in procs:
@@ -46,7 +43,16 @@ class TestDDP:
                 for q in procs:
                     q.kill()
                 raise
+        return outs, procs
+
+    def test_two_processes_gloo(self, tmp_path):
+        cfg = TrainConfig(model="toy", out=str(tmp_path / "ddp"), epochs=2, batch_size=4, progress=False, threads=1,
+                          ckpt_every=3, val_every=1, seed=11, device="cpu")
+        (tmp_path / "ddp").mkdir()
+        cfg.to_json(tmp_path / "cfg.json")
+        outs, procs = self._launch(tmp_path, [])
         assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+
         p0 = load_file(str(tmp_path / "ddp" / "params_rank0.safetensors"))
         p1 = load_file(str(tmp_path / "ddp" / "params_rank1.safetensors"))
         assert all(torch.equal(p0[k], p1[k]) for k in p0)
@@ -77,3 +83,8 @@ class TestDDP:
         torch.manual_seed(cfg.seed)
         init = ToyModel(dropout=0.0).state_dict()
         assert any(not torch.allclose(p0[k], init[k]) for k in init)  # it trained
+
+        # rank 0's refusal (checkpoints present, no --resume) reaches rank 1: both fail, neither hangs
+        outs, procs = self._launch(tmp_path, [])
+        assert all(p.returncode != 0 for p in procs)
+        assert all("already holds checkpoints" in o[1] for o in outs), [o[1][-500:] for o in outs]
