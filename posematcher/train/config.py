@@ -257,7 +257,10 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
-    # Two CPU cores: batch 4 at 192 px with 512 points per template; 10 epochs; warm-up still 10 % of the steps.
+    # Two CPU cores: batch 4 at 192 px with 512 points per template; 10 epochs; warm-up still 10 % of the steps;
+    # bf16 autocast (AMX; ~1.5x the fp32 samples/s with the same loss curve, see the training report) and one
+    # DataLoader worker decoding the cached renders on the second core.
     "cpu_small": TrainConfig(model="cpu_small", epochs=10, crop=192, points_per_template=512, batch_size=4,
-                             val_max_samples=64, val_batch_size=4, ckpt_every=200, ckpt_minutes=10.0),
+                             precision="bf16", num_workers=1, val_max_samples=64, val_batch_size=4,
+                             ckpt_every=200, ckpt_minutes=10.0),
 }

@@ -49,7 +49,8 @@ class TestTrainEndToEnd:
         args = ["train", "--preset", "cpu_small", "--data", str(tiny_cache), "--out", str(run), "--crop", "64",
                 "--set", "points_per_template=32", "--batch-size", "2", "--set", "queries_per_object=2",
                 "--set", "val_fraction=0.34", "--set", "val_max_samples=2", "--set", "val_batch_size=2",
-                "--epochs", "2", "--threads", "1", "--no-progress", "--ckpt-every", "1"]
+                "--epochs", "2", "--threads", "1", "--no-progress", "--ckpt-every", "1", "--precision", "fp32",
+                "--workers", "0"]
         assert main(args + ["--max-steps", "3"]) == 0
         res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         # 2 training objects x 2 queries = 4 samples = 2 steps of 2 per epoch; max_steps 3 ends the schedule at 3
