@@ -463,7 +463,9 @@ class PoseMatcher(nn.Module):
 
         Returns:
             The ``ref_*``, ``dT``, ``dz``, ``zoom_logits``, ``R_refined``, ``t_refined`` keys of :meth:`forward`
-            (top ``refiner.num_matches`` matches by confidence, no ground-truth padding).
+            (top ``refiner.num_matches`` matches by confidence, no ground-truth padding).  A sample without
+            any valid re-projected match (``ref_valid[b].sum() == 0``) still gets finite ``dT, dz`` (the CNN on
+            an empty map): the caller should keep its initial pose then.
         """
         if self.refiner is None:
             raise ValueError("refine: this model was built with refiner.enabled = False")
