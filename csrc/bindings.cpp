@@ -8,6 +8,283 @@
 namespace py = pybind11;
 
 // ==== section: linear_attention / io_attention (csrc/linear_attention.h) ====
+#include "linear_attention.h"
+
+namespace pm_la {
+using pm::DType;
+
+constexpr double kDefaultEps = 1e-6;
+constexpr long long kMaxThreads = 1024;
+
+// A 4-D float tensor argument (common.h policy) that is also aligned for its dtype (Eigen / UBSan).
+py::array tensor4(const py::handle& obj, const char* name, const char* expected, DType* dt, bool set_dtype) {
+  py::array a = pm::float_arg(obj, name, expected, 4, dt, set_dtype);
+  const std::size_t align = *dt == DType::F32 ? alignof(float) : alignof(double);
+  if (reinterpret_cast<std::uintptr_t>(a.data()) % align != 0) {
+    throw py::value_error(std::string(name) + ": expected an aligned array " + expected + " (call .copy())");
+  }
+  return a;
+}
+
+// Optional tensor argument: None -> absent (nullptr data).
+struct OptArray {
+  py::array a;
+  bool present = false;
+};
+
+OptArray opt_tensor4(const py::handle& obj, const char* name, const char* expected, DType* dt,
+                     std::initializer_list<py::ssize_t> shape) {
+  OptArray r;
+  if (obj.is_none()) return r;
+  r.a = tensor4(obj, name, expected, dt, false);
+  int axis = 0;
+  for (py::ssize_t s : shape) pm::expect_dim(r.a, axis++, s, name, expected);
+  r.present = true;
+  return r;
+}
+
+void expect_dims(const py::array& a, std::initializer_list<py::ssize_t> shape, const char* name,
+                 const char* expected) {
+  int axis = 0;
+  for (py::ssize_t s : shape) pm::expect_dim(a, axis++, s, name, expected);
+}
+
+void expect_positive(const py::array& a, std::initializer_list<int> axes, const char* name, const char* expected) {
+  for (int axis : axes) {
+    if (a.shape(axis) < 1) {
+      throw py::value_error(std::string(name) + ": expected shape " + expected + " with dim " +
+                            std::to_string(axis) + " >= 1, got " + pm::shape_str(a));
+    }
+  }
+}
+
+double eps_arg(const py::handle& obj) {
+  if (!(PyFloat_Check(obj.ptr()) || PyLong_Check(obj.ptr())) || PyBool_Check(obj.ptr())) {
+    throw py::type_error("eps: expected a float > 0, got " + std::string(py::str(py::type::of(obj).attr("__name__"))));
+  }
+  const double e = PyFloat_AsDouble(obj.ptr());
+  if (e == -1.0 && PyErr_Occurred()) {
+    PyErr_Clear();
+    throw py::value_error("eps: expected a finite float > 0 (out of range)");
+  }
+  if (!std::isfinite(e) || !(e > 0.0)) throw py::value_error("eps: expected a finite float > 0, got " + std::to_string(e));
+  return e;
+}
+
+int threads_arg(const py::handle& obj) {
+  if (!PyLong_Check(obj.ptr()) || PyBool_Check(obj.ptr())) {
+    throw py::type_error("num_threads: expected an int (<= 0: OpenMP default), got " +
+                         std::string(py::str(py::type::of(obj).attr("__name__"))));
+  }
+  int overflow = 0;
+  const long long n = PyLong_AsLongLongAndOverflow(obj.ptr(), &overflow);
+  if (overflow > 0 || n > kMaxThreads) {
+    throw py::value_error("num_threads: expected an int <= " + std::to_string(kMaxThreads));
+  }
+  return overflow < 0 || n <= 0 ? 0 : static_cast<int>(n);
+}
+
+template <typename T>
+const T* ptr(const py::array& a) {
+  return static_cast<const T*>(a.data());
+}
+
+template <typename T>
+const T* ptr(const OptArray& a) {
+  return a.present ? static_cast<const T*>(a.a.data()) : nullptr;
+}
+
+template <typename T>
+py::array_t<T> empty(std::initializer_list<py::ssize_t> shape) {
+  return py::array_t<T>(std::vector<py::ssize_t>(shape));
+}
+
+// q, k, v of one linear attention.  Returns (B, L, S, H, D, Dv).
+struct QKV {
+  py::array q, k, v;
+  py::ssize_t B, L, S, H, D, Dv;
+};
+
+QKV qkv_args(const py::handle& q, const py::handle& k, const py::handle& v, const char* nq, const char* nk,
+             const char* nv, DType* dt, bool set_dtype) {
+  QKV r;
+  r.q = tensor4(q, nq, "[B, L, H, D]", dt, set_dtype);
+  expect_positive(r.q, {2, 3}, nq, "[B, L, H, D]");
+  r.B = r.q.shape(0), r.L = r.q.shape(1), r.H = r.q.shape(2), r.D = r.q.shape(3);
+  r.k = tensor4(k, nk, "[B, S, H, D] (B, H, D as the queries)", dt, false);
+  pm::expect_dim(r.k, 0, r.B, nk, "[B, S, H, D] (B, H, D as the queries)");
+  pm::expect_dim(r.k, 2, r.H, nk, "[B, S, H, D] (B, H, D as the queries)");
+  pm::expect_dim(r.k, 3, r.D, nk, "[B, S, H, D] (B, H, D as the queries)");
+  r.S = r.k.shape(1);
+  r.v = tensor4(v, nv, "[B, S, H, Dv] (B, S, H as the keys)", dt, false);
+  expect_dims(r.v, {r.B, r.S, r.H}, nv, "[B, S, H, Dv] (B, S, H as the keys)");
+  expect_positive(r.v, {3}, nv, "[B, S, H, Dv] (B, S, H as the keys)");
+  r.Dv = r.v.shape(3);
+  return r;
+}
+
+py::tuple linear_attention_fwd(const py::handle& q, const py::handle& k, const py::handle& v,
+                               const py::handle& q_mask, const py::handle& kv_mask, const py::handle& eps,
+                               const py::handle& num_threads) {
+  DType dt;
+  QKV a = qkv_args(q, k, v, "q", "k", "v", &dt, true);
+  py::array keep_qm, keep_km;
+  const bool* qm = pm::mask_arg(q_mask, "q_mask", "[B, L]", {a.B, a.L}, &keep_qm);
+  const bool* km = pm::mask_arg(kv_mask, "kv_mask", "[B, S]", {a.B, a.S}, &keep_km);
+  const double e = eps_arg(eps);
+  const int nt = threads_arg(num_threads);
+  auto run = [&](auto tag) -> py::tuple {
+    using T = decltype(tag);
+    auto out = empty<T>({a.B, a.L, a.H, a.Dv});
+    auto kv = empty<T>({a.B, a.H, a.D, a.Dv + 1});
+    T *po = out.mutable_data(), *pkv = kv.mutable_data();
+    {
+      py::gil_scoped_release release;
+      pm::linear_attention_forward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, a.B, a.L, a.S, a.H, a.D,
+                                      a.Dv, static_cast<T>(e), po, pkv, nt);
+    }
+    return py::make_tuple(out, kv);
+  };
+  return dt == DType::F32 ? run(float{}) : run(double{});
+}
+
+py::tuple linear_attention_bwd(const py::handle& q, const py::handle& k, const py::handle& v,
+                               const py::handle& q_mask, const py::handle& kv_mask, const py::handle& out,
+                               const py::handle& kv, const py::handle& grad_out, const py::handle& eps,
+                               const py::handle& num_threads) {
+  DType dt;
+  QKV a = qkv_args(q, k, v, "q", "k", "v", &dt, true);
+  py::array keep_qm, keep_km;
+  const bool* qm = pm::mask_arg(q_mask, "q_mask", "[B, L]", {a.B, a.L}, &keep_qm);
+  const bool* km = pm::mask_arg(kv_mask, "kv_mask", "[B, S]", {a.B, a.S}, &keep_km);
+  py::array ao = tensor4(out, "out", "[B, L, H, Dv] (the forward's output)", &dt, false);
+  expect_dims(ao, {a.B, a.L, a.H, a.Dv}, "out", "[B, L, H, Dv] (the forward's output)");
+  py::array akv = tensor4(kv, "kv", "[B, H, D, Dv + 1] (the forward's saved kv)", &dt, false);
+  expect_dims(akv, {a.B, a.H, a.D, a.Dv + 1}, "kv", "[B, H, D, Dv + 1] (the forward's saved kv)");
+  py::array ag = tensor4(grad_out, "grad_out", "[B, L, H, Dv]", &dt, false);
+  expect_dims(ag, {a.B, a.L, a.H, a.Dv}, "grad_out", "[B, L, H, Dv]");
+  const double e = eps_arg(eps);
+  const int nt = threads_arg(num_threads);
+  auto run = [&](auto tag) -> py::tuple {
+    using T = decltype(tag);
+    auto dq = empty<T>({a.B, a.L, a.H, a.D});
+    auto dk = empty<T>({a.B, a.S, a.H, a.D});
+    auto dv = empty<T>({a.B, a.S, a.H, a.Dv});
+    T *pdq = dq.mutable_data(), *pdk = dk.mutable_data(), *pdv = dv.mutable_data();
+    {
+      py::gil_scoped_release release;
+      pm::linear_attention_backward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, ptr<T>(ao), ptr<T>(akv),
+                                       ptr<T>(ag), a.B, a.L, a.S, a.H, a.D, a.Dv, static_cast<T>(e), pdq, pdk,
+                                       pdv, nt);
+    }
+    return py::make_tuple(dq, dk, dv);
+  };
+  return dt == DType::F32 ? run(float{}) : run(double{});
+}
+
+// Validated inputs of the IO-Layer: image (N tokens) and object (M points) Q/K/V and masks.
+struct IO {
+  QKV i, o;
+  py::array keep_mi, keep_mo;
+  const bool *mi, *mo;
+};
+
+IO io_args(const py::handle& q_i, const py::handle& k_i, const py::handle& v_i, const py::handle& q_o,
+           const py::handle& k_o, const py::handle& v_o, const py::handle& mask_i, const py::handle& mask_o,
+           DType* dt) {
+  IO r;
+  r.i = qkv_args(q_i, k_i, v_i, "q_i", "k_i", "v_i", dt, true);
+  pm::expect_dim(r.i.k, 1, r.i.L, "k_i", "[B, N, H, D] (B, N, H, D as q_i)");
+  r.o = qkv_args(q_o, k_o, v_o, "q_o", "k_o", "v_o", dt, false);
+  const char* eo = "[B, M, H, D] (B, H, D as q_i)";
+  pm::expect_dim(r.o.q, 0, r.i.B, "q_o", eo);
+  pm::expect_dim(r.o.q, 2, r.i.H, "q_o", eo);
+  pm::expect_dim(r.o.q, 3, r.i.D, "q_o", eo);
+  pm::expect_dim(r.o.k, 1, r.o.L, "k_o", "[B, M, H, D] (B, M, H, D as q_o)");
+  pm::expect_dim(r.o.v, 3, r.i.Dv, "v_o", "[B, M, H, Dv] (Dv as v_i)");
+  r.mi = pm::mask_arg(mask_i, "mask_i", "[B, N]", {r.i.B, r.i.L}, &r.keep_mi);
+  r.mo = pm::mask_arg(mask_o, "mask_o", "[B, M]", {r.o.B, r.o.L}, &r.keep_mo);
+  return r;
+}
+
+py::tuple io_attention_fwd(const py::handle& q_i, const py::handle& k_i, const py::handle& v_i,
+                           const py::handle& q_o, const py::handle& k_o, const py::handle& v_o,
+                           const py::handle& mask_i, const py::handle& mask_o, const py::handle& eps,
+                           const py::handle& num_threads) {
+  DType dt;
+  IO a = io_args(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, &dt);
+  const double e = eps_arg(eps);
+  const int nt = threads_arg(num_threads);
+  const auto B = a.i.B, N = a.i.L, M = a.o.L, H = a.i.H, D = a.i.D, Dv = a.i.Dv;
+  auto run = [&](auto tag) -> py::tuple {
+    using T = decltype(tag);
+    auto si = empty<T>({B, N, H, Dv}), ci = empty<T>({B, N, H, Dv});
+    auto so = empty<T>({B, M, H, Dv}), co = empty<T>({B, M, H, Dv});
+    auto kvi = empty<T>({B, H, D, Dv + 1}), kvo = empty<T>({B, H, D, Dv + 1});
+    T *psi = si.mutable_data(), *pci = ci.mutable_data(), *pso = so.mutable_data(), *pco = co.mutable_data();
+    T *pkvi = kvi.mutable_data(), *pkvo = kvo.mutable_data();
+    {
+      py::gil_scoped_release release;
+      pm::io_attention_forward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q), ptr<T>(a.o.k),
+                                  ptr<T>(a.o.v), a.mi, a.mo, B, N, M, H, D, Dv, static_cast<T>(e), psi, pci, pso,
+                                  pco, pkvi, pkvo, nt);
+    }
+    return py::make_tuple(si, ci, so, co, kvi, kvo);
+  };
+  return dt == DType::F32 ? run(float{}) : run(double{});
+}
+
+py::tuple io_attention_bwd(const py::handle& q_i, const py::handle& k_i, const py::handle& v_i,
+                           const py::handle& q_o, const py::handle& k_o, const py::handle& v_o,
+                           const py::handle& mask_i, const py::handle& mask_o, const py::handle& self_i,
+                           const py::handle& cross_i, const py::handle& self_o, const py::handle& cross_o,
+                           const py::handle& kv_i, const py::handle& kv_o, const py::handle& g_self_i,
+                           const py::handle& g_cross_i, const py::handle& g_self_o, const py::handle& g_cross_o,
+                           const py::handle& eps, const py::handle& num_threads) {
+  DType dt;
+  IO a = io_args(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, &dt);
+  const auto B = a.i.B, N = a.i.L, M = a.o.L, H = a.i.H, D = a.i.D, Dv = a.i.Dv;
+  const char* ei = "[B, N, H, Dv]";
+  const char* eo = "[B, M, H, Dv]";
+  const char* ekv = "[B, H, D, Dv + 1] (the forward's saved kv)";
+  py::array asi = tensor4(self_i, "self_i", ei, &dt, false);
+  expect_dims(asi, {B, N, H, Dv}, "self_i", ei);
+  py::array aci = tensor4(cross_i, "cross_i", ei, &dt, false);
+  expect_dims(aci, {B, N, H, Dv}, "cross_i", ei);
+  py::array aso = tensor4(self_o, "self_o", eo, &dt, false);
+  expect_dims(aso, {B, M, H, Dv}, "self_o", eo);
+  py::array aco = tensor4(cross_o, "cross_o", eo, &dt, false);
+  expect_dims(aco, {B, M, H, Dv}, "cross_o", eo);
+  py::array akvi = tensor4(kv_i, "kv_i", ekv, &dt, false);
+  expect_dims(akvi, {B, H, D, Dv + 1}, "kv_i", ekv);
+  py::array akvo = tensor4(kv_o, "kv_o", ekv, &dt, false);
+  expect_dims(akvo, {B, H, D, Dv + 1}, "kv_o", ekv);
+  // Gradients: None = zero.
+  const OptArray gsi = opt_tensor4(g_self_i, "g_self_i", "[B, N, H, Dv] or None", &dt, {B, N, H, Dv});
+  const OptArray gci = opt_tensor4(g_cross_i, "g_cross_i", "[B, N, H, Dv] or None", &dt, {B, N, H, Dv});
+  const OptArray gso = opt_tensor4(g_self_o, "g_self_o", "[B, M, H, Dv] or None", &dt, {B, M, H, Dv});
+  const OptArray gco = opt_tensor4(g_cross_o, "g_cross_o", "[B, M, H, Dv] or None", &dt, {B, M, H, Dv});
+  const double e = eps_arg(eps);
+  const int nt = threads_arg(num_threads);
+  auto run = [&](auto tag) -> py::tuple {
+    using T = decltype(tag);
+    auto dqi = empty<T>({B, N, H, D}), dki = empty<T>({B, N, H, D}), dvi = empty<T>({B, N, H, Dv});
+    auto dqo = empty<T>({B, M, H, D}), dko = empty<T>({B, M, H, D}), dvo = empty<T>({B, M, H, Dv});
+    T *p0 = dqi.mutable_data(), *p1 = dki.mutable_data(), *p2 = dvi.mutable_data();
+    T *p3 = dqo.mutable_data(), *p4 = dko.mutable_data(), *p5 = dvo.mutable_data();
+    {
+      py::gil_scoped_release release;
+      pm::io_attention_backward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q), ptr<T>(a.o.k),
+                                   ptr<T>(a.o.v), a.mi, a.mo, ptr<T>(asi), ptr<T>(aci), ptr<T>(aso), ptr<T>(aco),
+                                   ptr<T>(akvi), ptr<T>(akvo), ptr<T>(gsi), ptr<T>(gci), ptr<T>(gso), ptr<T>(gco),
+                                   B, N, M, H, D, Dv, static_cast<T>(e), p0, p1, p2, p3, p4, p5, nt);
+    }
+    return py::make_tuple(dqi, dki, dvi, dqo, dko, dvo);
+  };
+  return dt == DType::F32 ? run(float{}) : run(double{});
+}
+
+}  // namespace pm_la
 // ==== end section: linear_attention ====
 
 // ==== section: dual_softmax_match (csrc/dual_softmax.h) ====
@@ -27,6 +304,26 @@ PYBIND11_MODULE(_core, m) {
   m.attr("has_openmp") = false;
 #endif
   // ==== module defs: linear_attention ====
+  {
+    using namespace pybind11::literals;
+    const py::object dflt_eps = py::float_(pm_la::kDefaultEps), dflt_nt = py::int_(0);
+    m.def("linear_attention_fwd", &pm_la::linear_attention_fwd, "q"_a, "k"_a, "v"_a, "q_mask"_a = py::none(),
+          "kv_mask"_a = py::none(), "eps"_a = dflt_eps, "num_threads"_a = dflt_nt,
+          "Linear attention forward (csrc/linear_attention.h): q [B,L,H,D], k [B,S,H,D], v [B,S,H,Dv] float32/64,\n"
+          "masks [B,L] / [B,S] bool or None -> (out [B,L,H,Dv], kv [B,H,D,Dv+1] saved for the backward).");
+    m.def("linear_attention_bwd", &pm_la::linear_attention_bwd, "q"_a, "k"_a, "v"_a, "q_mask"_a, "kv_mask"_a,
+          "out"_a, "kv"_a, "grad_out"_a, "eps"_a = dflt_eps, "num_threads"_a = dflt_nt,
+          "Linear attention backward: the forward's inputs, out, kv and grad_out [B,L,H,Dv] -> (dq, dk, dv).");
+    m.def("io_attention_fwd", &pm_la::io_attention_fwd, "q_i"_a, "k_i"_a, "v_i"_a, "q_o"_a, "k_o"_a, "v_o"_a,
+          "mask_i"_a = py::none(), "mask_o"_a = py::none(), "eps"_a = dflt_eps, "num_threads"_a = dflt_nt,
+          "IO-Layer attention forward: image q_i,k_i [B,N,H,D], v_i [B,N,H,Dv], object q_o,k_o [B,M,H,D],\n"
+          "v_o [B,M,H,Dv], masks [B,N] / [B,M] -> (self_i, cross_i, self_o, cross_o, kv_i, kv_o).");
+    m.def("io_attention_bwd", &pm_la::io_attention_bwd, "q_i"_a, "k_i"_a, "v_i"_a, "q_o"_a, "k_o"_a, "v_o"_a,
+          "mask_i"_a, "mask_o"_a, "self_i"_a, "cross_i"_a, "self_o"_a, "cross_o"_a, "kv_i"_a, "kv_o"_a,
+          "g_self_i"_a, "g_cross_i"_a, "g_self_o"_a, "g_cross_o"_a, "eps"_a = dflt_eps, "num_threads"_a = dflt_nt,
+          "IO-Layer attention backward: the forward's inputs, outputs, kv_i, kv_o and the four output gradients\n"
+          "(None = zero) -> (dq_i, dk_i, dv_i, dq_o, dk_o, dv_o).");
+  }
   // ==== end module defs: linear_attention ====
   // ==== module defs: dual_softmax_match ====
   // ==== end module defs: dual_softmax_match ====
