@@ -16,14 +16,31 @@ using pm::DType;
 constexpr double kDefaultEps = 1e-6;
 constexpr long long kMaxThreads = 1024;
 
-// A 4-D float tensor argument (common.h policy) that is also aligned for its dtype (Eigen / UBSan).
+// A 4-D float tensor argument: the common.h policy (pm::float_arg) except the NaN/Inf scan, which the kernels
+// do on each chunk while it is in cache (a separate pass costs about as much as the whole forward's memory
+// traffic); `raise_nonfinite` turns their report into the ValueError.  Also requires dtype alignment.
 py::array tensor4(const py::handle& obj, const char* name, const char* expected, DType* dt, bool set_dtype) {
-  py::array a = pm::float_arg(obj, name, expected, 4, dt, set_dtype);
+  py::array a = pm::as_array(obj, name, expected);
+  if (set_dtype) *dt = pm::float_dtype(a, name, expected);
+  else pm::expect_dtype(a, *dt, name, expected);
+  pm::expect_ndim(a, 4, name, expected);
+  pm::expect_contiguous(a, name);
   const std::size_t align = *dt == DType::F32 ? alignof(float) : alignof(double);
   if (reinterpret_cast<std::uintptr_t>(a.data()) % align != 0) {
     throw py::value_error(std::string(name) + ": expected an aligned array " + expected + " (call .copy())");
   }
   return a;
+}
+
+// Bit i of a kernel's report = the i-th floating input in `names` holds a NaN or Inf.
+void raise_nonfinite(uint32_t bits, std::initializer_list<const char*> names) {
+  if (!bits) return;
+  int i = 0;
+  for (const char* n : names) {
+    if (bits & (1u << i)) throw py::value_error(std::string(n) + ": contains NaN or Inf");
+    ++i;
+  }
+  throw py::value_error("an input contains NaN or Inf");
 }
 
 // Optional tensor argument: None -> absent (nullptr data).
@@ -138,11 +155,13 @@ py::tuple linear_attention_fwd(const py::handle& q, const py::handle& k, const p
     auto out = empty<T>({a.B, a.L, a.H, a.Dv});
     auto kv = empty<T>({a.B, a.H, a.D, a.Dv + 1});
     T *po = out.mutable_data(), *pkv = kv.mutable_data();
+    uint32_t bad;
     {
       py::gil_scoped_release release;
-      pm::linear_attention_forward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, a.B, a.L, a.S, a.H, a.D,
-                                      a.Dv, static_cast<T>(e), po, pkv, nt);
+      bad = pm::linear_attention_forward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, a.B, a.L, a.S, a.H,
+                                            a.D, a.Dv, static_cast<T>(e), po, pkv, nt);
     }
+    raise_nonfinite(bad, {"q", "k", "v"});
     return py::make_tuple(out, kv);
   };
   return dt == DType::F32 ? run(float{}) : run(double{});
@@ -161,6 +180,7 @@ py::tuple linear_attention_bwd(const py::handle& q, const py::handle& k, const p
   expect_dims(ao, {a.B, a.L, a.H, a.Dv}, "out", "[B, L, H, Dv] (the forward's output)");
   py::array akv = tensor4(kv, "kv", "[B, H, D, Dv + 1] (the forward's saved kv)", &dt, false);
   expect_dims(akv, {a.B, a.H, a.D, a.Dv + 1}, "kv", "[B, H, D, Dv + 1] (the forward's saved kv)");
+  pm::expect_finite(akv, dt, "kv");
   py::array ag = tensor4(grad_out, "grad_out", "[B, L, H, Dv]", &dt, false);
   expect_dims(ag, {a.B, a.L, a.H, a.Dv}, "grad_out", "[B, L, H, Dv]");
   const double e = eps_arg(eps);
@@ -171,12 +191,14 @@ py::tuple linear_attention_bwd(const py::handle& q, const py::handle& k, const p
     auto dk = empty<T>({a.B, a.S, a.H, a.D});
     auto dv = empty<T>({a.B, a.S, a.H, a.Dv});
     T *pdq = dq.mutable_data(), *pdk = dk.mutable_data(), *pdv = dv.mutable_data();
+    uint32_t bad;
     {
       py::gil_scoped_release release;
-      pm::linear_attention_backward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, ptr<T>(ao), ptr<T>(akv),
-                                       ptr<T>(ag), a.B, a.L, a.S, a.H, a.D, a.Dv, static_cast<T>(e), pdq, pdk,
-                                       pdv, nt);
+      bad = pm::linear_attention_backward<T>(ptr<T>(a.q), ptr<T>(a.k), ptr<T>(a.v), qm, km, ptr<T>(ao),
+                                             ptr<T>(akv), ptr<T>(ag), a.B, a.L, a.S, a.H, a.D, a.Dv,
+                                             static_cast<T>(e), pdq, pdk, pdv, nt);
     }
+    raise_nonfinite(bad, {"q", "k", "v", "out", "kv", "grad_out"});
     return py::make_tuple(dq, dk, dv);
   };
   return dt == DType::F32 ? run(float{}) : run(double{});
@@ -223,12 +245,14 @@ py::tuple io_attention_fwd(const py::handle& q_i, const py::handle& k_i, const p
     auto kvi = empty<T>({B, H, D, Dv + 1}), kvo = empty<T>({B, H, D, Dv + 1});
     T *psi = si.mutable_data(), *pci = ci.mutable_data(), *pso = so.mutable_data(), *pco = co.mutable_data();
     T *pkvi = kvi.mutable_data(), *pkvo = kvo.mutable_data();
+    uint32_t bad;
     {
       py::gil_scoped_release release;
-      pm::io_attention_forward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q), ptr<T>(a.o.k),
-                                  ptr<T>(a.o.v), a.mi, a.mo, B, N, M, H, D, Dv, static_cast<T>(e), psi, pci, pso,
-                                  pco, pkvi, pkvo, nt);
+      bad = pm::io_attention_forward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q),
+                                        ptr<T>(a.o.k), ptr<T>(a.o.v), a.mi, a.mo, B, N, M, H, D, Dv,
+                                        static_cast<T>(e), psi, pci, pso, pco, pkvi, pkvo, nt);
     }
+    raise_nonfinite(bad, {"q_i", "k_i", "v_i", "q_o", "k_o", "v_o"});
     return py::make_tuple(si, ci, so, co, kvi, kvo);
   };
   return dt == DType::F32 ? run(float{}) : run(double{});
@@ -259,6 +283,8 @@ py::tuple io_attention_bwd(const py::handle& q_i, const py::handle& k_i, const p
   expect_dims(akvi, {B, H, D, Dv + 1}, "kv_i", ekv);
   py::array akvo = tensor4(kv_o, "kv_o", ekv, &dt, false);
   expect_dims(akvo, {B, H, D, Dv + 1}, "kv_o", ekv);
+  pm::expect_finite(akvi, dt, "kv_i");
+  pm::expect_finite(akvo, dt, "kv_o");
   // Gradients: None = zero.
   const OptArray gsi = opt_tensor4(g_self_i, "g_self_i", "[B, N, H, Dv] or None", &dt, {B, N, H, Dv});
   const OptArray gci = opt_tensor4(g_cross_i, "g_cross_i", "[B, N, H, Dv] or None", &dt, {B, N, H, Dv});
@@ -272,13 +298,16 @@ py::tuple io_attention_bwd(const py::handle& q_i, const py::handle& k_i, const p
     auto dqo = empty<T>({B, M, H, D}), dko = empty<T>({B, M, H, D}), dvo = empty<T>({B, M, H, Dv});
     T *p0 = dqi.mutable_data(), *p1 = dki.mutable_data(), *p2 = dvi.mutable_data();
     T *p3 = dqo.mutable_data(), *p4 = dko.mutable_data(), *p5 = dvo.mutable_data();
+    uint32_t bad;
     {
       py::gil_scoped_release release;
-      pm::io_attention_backward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q), ptr<T>(a.o.k),
+      bad = pm::io_attention_backward<T>(ptr<T>(a.i.q), ptr<T>(a.i.k), ptr<T>(a.i.v), ptr<T>(a.o.q), ptr<T>(a.o.k),
                                    ptr<T>(a.o.v), a.mi, a.mo, ptr<T>(asi), ptr<T>(aci), ptr<T>(aso), ptr<T>(aco),
                                    ptr<T>(akvi), ptr<T>(akvo), ptr<T>(gsi), ptr<T>(gci), ptr<T>(gso), ptr<T>(gco),
                                    B, N, M, H, D, Dv, static_cast<T>(e), p0, p1, p2, p3, p4, p5, nt);
     }
+    raise_nonfinite(bad, {"q_i", "k_i", "v_i", "q_o", "k_o", "v_o", "self_i", "cross_i", "self_o", "cross_o",
+                          "kv_i", "kv_o", "g_self_i", "g_cross_i", "g_self_o", "g_cross_o"});
     return py::make_tuple(dqi, dki, dvi, dqo, dko, dvo);
   };
   return dt == DType::F32 ? run(float{}) : run(double{});

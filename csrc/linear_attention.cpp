@@ -1,27 +1,42 @@
 // Linear attention / IO-Layer attention kernels (see linear_attention.h for shapes and the math).
 //
-// Structure: per (batch, head) pair, one OpenMP task.  Rows of the [B, R, H, C] tensors for that head are
-// strided (stride H * C); each block of kBlock rows is gathered into a contiguous thread-local buffer, phi is
-// applied there (vectorised Eigen array ops), and the block goes through Eigen GEMMs:
+// Data layout [B, R, H, C] interleaves the heads, so one (batch, head) pair's rows are strided.  Walking one
+// head at a time through the whole sequence is latency-bound (a 128-byte read every 1 KiB), so the kernels are
+// token-major instead: the work is split into chunks of kChunk consecutive tokens of one batch element (a
+// contiguous slab of memory that then stays in L2), and every head is processed from that slab before moving
+// on.  Per chunk, phi of the whole slab (all heads) goes into a thread-local buffer in one vectorised pass
+// (masked rows set to zero, which removes them from every product), and each head's rows are used in place as
+// strided Eigen maps by the GEMMs:
 //
-//   forward, keys:     KVa += phi(K_blk)^T [V_blk | 1]                ([D, Dv+1], double accumulation)
-//   forward, queries:  R = phi(Q_blk) [KVa_1 | ... | KVa_n]           (n = 1 or 2 attentions sharing phi(Q))
+//   forward, keys:     KVa_h += [phi(K)^T V | colsum phi(K)]     [D, Dv+1]: [KV | Ksum]
+//   forward, queries:  R = phi(Q) [KVa_self | KVa_cross]         one GEMM for the one or two attentions
 //                      out_a = R[:, a, :Dv] / (R[:, a, Dv] + eps)
-//   backward, queries: dNa = [g / z | -(g . out) / z] per attention   (z = phi(q) . Ksum + eps)
-//                      dphi(Q) = dNa [KVa_1 | ...]^T,   dKVa_a += phi(Q)^T dNa_a
-//   backward, keys:    dphi(K) = [V | 1] dKVa^T,        dV = phi(K) dKV
-//   and d/dx phi(x) = min(phi(x), 1).
-// Masked rows are skipped in the reductions and written as zeros in the row outputs.
+//   backward, queries: dNa = [g / z | -(g . out) / z]            z = phi(q) . Ksum + eps, per attention
+//                      dphi(Q) = dNa [KVa_1 | ...]^T,  dKVa_a += phi(Q)^T dNa_a
+//   backward, keys:    dphi(K) = V dKV^T + dKsum,      dV = phi(K) dKV
+//   with d/dx phi(x) = min(phi(x), 1).
+//
+// Reductions over the sequence (KVa forward, dKVa backward) are split in groups of kGroup chunks: each group
+// is one task writing its own double-precision partial, and partials are summed in group order afterwards.
+// So results are deterministic and independent of the thread count.  Masked rows have phi = 0 and 1/z = 0:
+// they add nothing to the reductions and get zero outputs and gradients.  Each chunk of every floating input
+// is also checked for NaN/Inf on its first touch (the functions return a bit set of the offending inputs).
 #include "linear_attention.h"
 
 #include <Eigen/Core>
 
 #include <algorithm>
+#include <atomic>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #ifdef _OPENMP
 #include <omp.h>
+#endif
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#define PM_X86 1
 #endif
 
 namespace pm {
@@ -33,382 +48,729 @@ template <typename T>
 using MapMat = Eigen::Map<Mat<T>>;
 template <typename T>
 using CMapMat = Eigen::Map<const Mat<T>>;
-
-constexpr int64_t kBlock = 256;  // rows per gathered block
-
-// A [B, R, H, C] tensor (C-contiguous), addressed by (batch, row, head).
 template <typename T>
-struct Tok {
-  const T* p;
-  int64_t R, H, C;
-  const T* row(int64_t b, int64_t r, int64_t h) const { return p + ((b * R + r) * H + h) * C; }
+using CMapRow = Eigen::Map<const Eigen::Matrix<T, 1, Eigen::Dynamic>>;
+template <typename T>
+using MapRow = Eigen::Map<Eigen::Matrix<T, 1, Eigen::Dynamic>>;
+
+constexpr int64_t kChunk = 128;  // tokens per chunk
+constexpr int64_t kGroup = 8;    // chunks per reduction task
+
+inline int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
+
+// True if none of p[0..n) is NaN or Inf (exponent bits all ones); branch-free so it vectorises.
+template <typename T>
+bool all_finite(const T* p, int64_t n) {
+  using U = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
+  const U e = sizeof(T) == 4 ? U(0x7f800000u) : U(0x7ff0000000000000ull);
+  U bad = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    U u;
+    std::memcpy(&u, p + i, sizeof(U));
+    bad |= U((u & e) == e);
+  }
+  return bad == 0;
+}
+
+// Non-finite input flags (bit = input index in the public function's argument order).
+struct Flags {
+  std::atomic<uint32_t> bits{0};
+  template <typename T>
+  void check(const T* p, int64_t n, int bit) {
+    if (p && !all_finite(p, n)) bits.fetch_or(1u << bit, std::memory_order_relaxed);
+  }
 };
 
+// Copies a chunk's finished outputs from the thread-local buffer to the output tensor.  `stream` uses
+// non-temporal stores (no read-for-ownership of the destination lines, no cache pollution): chosen for
+// outputs larger than kStreamBytes, which will not be in cache when they are next read anyway.
+constexpr int64_t kStreamBytes = int64_t(4) << 20;
+
+inline void copy_out(void* dst, const void* src, size_t bytes, bool stream) {
+  char* d = static_cast<char*>(dst);
+  const char* s = static_cast<const char*>(src);
+#if defined(PM_X86) && (defined(__AVX512F__) || defined(__AVX__) || defined(__SSE2__))
+  if (stream) {
+    const size_t head = std::min(bytes, (64 - (reinterpret_cast<std::uintptr_t>(d) & 63)) & 63);
+    std::memcpy(d, s, head);
+    d += head, s += head, bytes -= head;
+#if defined(__AVX512F__)
+    for (; bytes >= 64; d += 64, s += 64, bytes -= 64)
+      _mm512_stream_si512(reinterpret_cast<__m512i*>(d), _mm512_loadu_si512(s));
+#elif defined(__AVX__)
+    for (; bytes >= 32; d += 32, s += 32, bytes -= 32)
+      _mm256_stream_si256(reinterpret_cast<__m256i*>(d), _mm256_loadu_si256(reinterpret_cast<const __m256i*>(s)));
+#else
+    for (; bytes >= 16; d += 16, s += 16, bytes -= 16)
+      _mm_stream_si128(reinterpret_cast<__m128i*>(d), _mm_loadu_si128(reinterpret_cast<const __m128i*>(s)));
+#endif
+  }
+#endif
+  (void)stream;
+  std::memcpy(d, s, bytes);
+}
+
+// Orders this thread's non-temporal stores before whatever follows (the end of the parallel region).
+inline void store_fence() {
+#if defined(PM_X86) && defined(__SSE2__)
+  _mm_sfence();
+#endif
+}
+
+// Software prefetch (into L2) of the chunk that follows the current one in memory, a slice per head, so
+// its loads overlap the current chunk's arithmetic.
+struct Prefetch {
+  const char* p[6];
+  size_t n[6];
+  int k = 0;
+  // Next kChunk rows after row r1 of batch b of y [B, R, H*C] (nothing past the end).
+  template <typename T>
+  void next(const T* y, int64_t B, int64_t b, int64_t R, int64_t HC, int64_t r1) {
+    if (!y) return;
+    const int64_t start = (b * R + r1) * HC, end = std::min(B * R * HC, start + kChunk * HC);
+    if (end <= start) return;
+    p[k] = reinterpret_cast<const char*>(y + start);
+    n[k++] = static_cast<size_t>(end - start) * sizeof(T);
+  }
+  void step(int64_t i, int64_t parts) const {
+    for (int j = 0; j < k; ++j)
+      for (size_t off = n[j] * i / parts & ~size_t(63), e = n[j] * (i + 1) / parts; off < e; off += 64)
+        __builtin_prefetch(p[j] + off, 0, 2);
+  }
+};
+
+// One set of keys/values: k [B, R, H, D], v [B, R, H, Dv], mask [B, R] (nullable).
 template <typename T>
-struct OutTok {
-  T* p;
-  int64_t R, H, C;
-  T* row(int64_t b, int64_t r, int64_t h) const { return p + ((b * R + r) * H + h) * C; }
+struct KeySide {
+  const T *k, *v;
+  const bool* mask;
+  int64_t R;
+  int bit_k, bit_v;
+  T* kv_out;         // forward: [B, H, D, Dv + 1]
+  const T* kv_in;    // backward: the forward's kv
+  T *dk, *dv;        // backward outputs
+};
+
+// One set of queries q [B, R, H, D] attending to n_attn (1 or 2) key sides.
+template <typename T>
+struct QuerySide {
+  const T* q;
+  const bool* mask;
+  int64_t R;
+  int bit_q;
+  int n_attn;
+  int key[2];            // key side of each attention
+  T* out[2];             // forward outputs [B, R, H, Dv]
+  const T* out_in[2];    // backward: the forward's outputs
+  const T* grad[2];      // backward: their gradients (nullptr = zero)
+  int bit_out[2], bit_grad[2];
+  T* dq;                 // backward output
+};
+
+struct Dims {
+  int64_t B, H, D, Dv;
 };
 
 // Masks are read as bytes (any non-zero byte = valid), so a NumPy bool view of arbitrary bytes is no UB.
-inline bool valid(const bool* mask, int64_t b, int64_t R, int64_t r) {
-  return !mask || reinterpret_cast<const unsigned char*>(mask)[b * R + r] != 0;
+inline bool valid(const bool* mask, int64_t i) {
+  return !mask || reinterpret_cast<const unsigned char*>(mask)[i] != 0;
 }
 
-// phi in place on the first n rows of X; if P is given, P = phi'(x) = min(phi(x), 1).
+// ---------------------------------------------------------------------------------------------------------
+// Small GEMMs.  Every product of these kernels is one of two shapes over a chunk of n <= kChunk rows:
+//   xw:  Y[i, :NC] = sum_k X[i, k] W[k, :NC]           (rows of X, W, Y strided)
+//   xty: A[d, :NC] += sum_i X[i, d] Y[i, :NC], d < D    (A contiguous [D, NC])
+// with NC = D, Dv or a few of them side by side.  When NC is a multiple of the SIMD packet (16 floats /
+// 8 doubles with AVX-512) they run as register-blocked micro-kernels on Eigen's portable packet layer (no
+// packing, operands read in place from L1/L2, accumulators in registers); otherwise (odd head widths, no
+// SIMD) through Eigen's general product on strided maps.  Eigen's GEMM costs about 2.5x more at these sizes.
 template <typename T>
-void apply_phi(Mat<T>& X, int64_t n, Mat<T>* P) {
-  auto A = X.topRows(n).array();
-  A = A.max(T(0)) + A.min(T(0)).exp();
-  if (P) P->topRows(n).array() = A.min(T(1));
+using Packet = typename Eigen::internal::packet_traits<T>::type;
+template <typename T>
+constexpr int kPacket = Eigen::internal::unpacket_traits<Packet<T>>::size;
+constexpr int kRegs = EIGEN_ARCH_DEFAULT_NUMBER_OF_REGISTERS;
+constexpr int kMaxNP = 6;  // widest fast-path NC, in packets
+
+constexpr int block_rows(int np) { return std::max(1, std::min(8, (kRegs - np - 2) / np)); }
+
+template <typename T>
+using CStrided = Eigen::Map<const Mat<T>, 0, Eigen::OuterStride<>>;
+template <typename T>
+using Strided = Eigen::Map<Mat<T>, 0, Eigen::OuterStride<>>;
+
+template <typename T, int NP, int RB>
+void xw_fixed(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, T* Y, int64_t ys) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>;
+  int64_t i = 0;
+  for (; i + RB <= n; i += RB) {
+    P acc[RB][NP];
+    for (int r = 0; r < RB; ++r)
+      for (int p = 0; p < NP; ++p) acc[r][p] = pset1<P>(T(0));
+    const T* x = X + i * xs;
+    for (int64_t k = 0; k < K; ++k) {
+      P wk[NP];
+      for (int p = 0; p < NP; ++p) wk[p] = ploadu<P>(W + k * ws + p * PS);
+      for (int r = 0; r < RB; ++r) {
+        const P xr = pset1<P>(x[r * xs + k]);
+        for (int p = 0; p < NP; ++p) acc[r][p] = pmadd(xr, wk[p], acc[r][p]);
+      }
+    }
+    for (int r = 0; r < RB; ++r)
+      for (int p = 0; p < NP; ++p) pstoreu(Y + (i + r) * ys + p * PS, acc[r][p]);
+  }
+  if constexpr (RB > 1) {
+    if (i < n) xw_fixed<T, NP, 1>(X + i * xs, xs, n - i, K, W, ws, Y + i * ys, ys);
+  }
+}
+
+template <typename T, int NP, int DB>
+void xty_fixed(const T* X, int64_t xs, const T* Y, int64_t ys, int64_t n, int64_t D, T* A) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>, NC = NP * PS;
+  int64_t d0 = 0;
+  for (; d0 + DB <= D; d0 += DB) {
+    P acc[DB][NP];
+    for (int r = 0; r < DB; ++r)
+      for (int p = 0; p < NP; ++p) acc[r][p] = ploadu<P>(A + (d0 + r) * NC + p * PS);
+    for (int64_t i = 0; i < n; ++i) {
+      P y[NP];
+      for (int p = 0; p < NP; ++p) y[p] = ploadu<P>(Y + i * ys + p * PS);
+      const T* x = X + i * xs + d0;
+      for (int r = 0; r < DB; ++r) {
+        const P xr = pset1<P>(x[r]);
+        for (int p = 0; p < NP; ++p) acc[r][p] = pmadd(xr, y[p], acc[r][p]);
+      }
+    }
+    for (int r = 0; r < DB; ++r)
+      for (int p = 0; p < NP; ++p) pstoreu(A + (d0 + r) * NC + p * PS, acc[r][p]);
+  }
+  if constexpr (DB > 1) {
+    if (d0 < D) xty_fixed<T, NP, 1>(X + d0, xs, Y, ys, n, D - d0, A + d0 * NC);
+  }
+}
+
+template <typename T>
+void xw(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, int64_t NC, T* Y, int64_t ys) {
+  constexpr int PS = kPacket<T>;
+  if (PS > 1 && NC % PS == 0 && NC / PS <= kMaxNP) {
+    switch (NC / PS) {
+      case 1: return xw_fixed<T, 1, block_rows(1)>(X, xs, n, K, W, ws, Y, ys);
+      case 2: return xw_fixed<T, 2, block_rows(2)>(X, xs, n, K, W, ws, Y, ys);
+      case 3: return xw_fixed<T, 3, block_rows(3)>(X, xs, n, K, W, ws, Y, ys);
+      case 4: return xw_fixed<T, 4, block_rows(4)>(X, xs, n, K, W, ws, Y, ys);
+      case 5: return xw_fixed<T, 5, block_rows(5)>(X, xs, n, K, W, ws, Y, ys);
+      case 6: return xw_fixed<T, 6, block_rows(6)>(X, xs, n, K, W, ws, Y, ys);
+      default: break;
+    }
+  }
+  Strided<T>(Y, n, NC, Eigen::OuterStride<>(ys)).noalias() =
+      CStrided<T>(X, n, K, Eigen::OuterStride<>(xs)) * CStrided<T>(W, K, NC, Eigen::OuterStride<>(ws));
+}
+
+template <typename T>
+void xty(const T* X, int64_t xs, const T* Y, int64_t ys, int64_t n, int64_t D, int64_t NC, T* A) {
+  constexpr int PS = kPacket<T>;
+  if (PS > 1 && NC % PS == 0 && NC / PS <= kMaxNP) {
+    switch (NC / PS) {
+      case 1: return xty_fixed<T, 1, block_rows(1)>(X, xs, Y, ys, n, D, A);
+      case 2: return xty_fixed<T, 2, block_rows(2)>(X, xs, Y, ys, n, D, A);
+      case 3: return xty_fixed<T, 3, block_rows(3)>(X, xs, Y, ys, n, D, A);
+      case 4: return xty_fixed<T, 4, block_rows(4)>(X, xs, Y, ys, n, D, A);
+      case 5: return xty_fixed<T, 5, block_rows(5)>(X, xs, Y, ys, n, D, A);
+      case 6: return xty_fixed<T, 6, block_rows(6)>(X, xs, Y, ys, n, D, A);
+      default: break;
+    }
+  }
+  MapMat<T>(A, D, NC).noalias() +=
+      CStrided<T>(X, n, D, Eigen::OuterStride<>(xs)).transpose() * CStrided<T>(Y, n, NC, Eigen::OuterStride<>(ys));
+}
+
+// s[:D] += sum_i c_i X[i, :D] (c = nullptr: c_i = 1).
+template <typename T>
+void weighted_rowsum(const T* X, int64_t xs, int64_t n, int64_t D, const T* c, int64_t cs, T* s) {
+  for (int64_t i = 0; i < n; ++i) {
+    const T* x = X + i * xs;
+    const T ci = c ? c[i * cs] : T(1);
+    for (int64_t d = 0; d < D; ++d) s[d] += ci * x[d];
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+
+// Columns of the per-head query operand Wq = [KV_0 | KV_1 | Ksum_0 Ksum_1 0..]: NA * Dv, then the Ksum block
+// padded to a packet so that one xw gives numerators and denominators.
+template <typename T>
+int64_t zpad(int n_attn) {
+  return ceil_div(n_attn, kPacket<T>) * kPacket<T>;
 }
 
 // Thread-local buffers.
 template <typename T>
 struct Work {
-  Mat<T> X, P, Va, R, dN, dX, part, Z;
-  Mat<double> acc;
-  std::vector<int64_t> idx;
-  Work(int64_t D, int64_t Dv, int64_t n_attn)
-      : X(kBlock, D), P(kBlock, D), Va(kBlock, Dv + 1), R(kBlock, n_attn * (Dv + 1)),
-        dN(kBlock, n_attn * (Dv + 1)), dX(kBlock, std::max(D, Dv)), part(D, n_attn * (Dv + 1)),
-        Z(kBlock, n_attn), acc(D, n_attn * (Dv + 1)), idx(kBlock) {}
+  Mat<T> X;       // phi of a chunk, all heads: [kChunk, H * D], masked rows zero
+  Mat<T> R;       // xw outputs of one head: [kChunk, up to 2 Dv + zpad] / [kChunk, D]
+  Mat<T> dN;      // [kChunk, 2 (Dv + 1)]: [dn_0 | dn_1 | dz_0 dz_1]
+  Mat<T> part;    // [D, Dv]
+  std::vector<T> ks, inv;
+  std::vector<T> Y;  // a chunk's row outputs, two [kChunk, H * max(D, Dv)] slabs
+  int64_t Ystride;
+  explicit Work(const Dims& d)
+      : X(kChunk, d.H * d.D), R(kChunk, std::max(2 * d.Dv + zpad<T>(2), d.D)), dN(kChunk, 2 * (d.Dv + 1)),
+        part(d.D, d.Dv), ks(d.D), inv(kChunk),
+        Y(static_cast<size_t>(2 * kChunk * d.H * std::max(d.D, d.Dv))),
+        Ystride(kChunk * d.H * std::max(d.D, d.Dv)) {}
+  T* slab(int i) { return Y.data() + i * Ystride; }
 };
 
-// Gathers the valid rows of block [r0, r1) of head (b, h) into w.X (and [v | 1] into w.Va when v is given);
-// returns their count, their row numbers in w.idx.
+// Chunk [r0, r1) of batch b of x [B, R, H, D] -> w.X[:n] = phi(x) (masked rows zero); checks x for NaN/Inf.
 template <typename T>
-int64_t gather(Work<T>& w, const Tok<T>& x, const Tok<T>* v, const bool* mask, int64_t b, int64_t h, int64_t r0,
-               int64_t r1) {
-  int64_t n = 0;
-  for (int64_t r = r0; r < r1; ++r) {
-    if (!valid(mask, b, x.R, r)) continue;
-    std::memcpy(&w.X(n, 0), x.row(b, r, h), sizeof(T) * x.C);
-    if (v) {
-      std::memcpy(&w.Va(n, 0), v->row(b, r, h), sizeof(T) * v->C);
-      w.Va(n, v->C) = T(1);
+void phi_chunk(Work<T>& w, Flags& f, const T* x, int bit, const bool* mask, int64_t b, int64_t R, int64_t HD,
+               int64_t r0, int64_t r1) {
+  const int64_t n = r1 - r0;
+  const T* src = x + (b * R + r0) * HD;
+  f.check(src, n * HD, bit);
+  auto A = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(src, n * HD);
+  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(w.X.data(), n * HD) = A.max(T(0)) + A.min(T(0)).exp();
+  if (mask)
+    for (int64_t i = 0; i < n; ++i)
+      if (!valid(mask, b * R + r0 + i)) w.X.row(i).setZero();
+}
+
+// Checks chunk [r0, r1) of y [B, R, H, C] for NaN/Inf.
+template <typename T>
+void check_chunk(Flags& f, const T* y, int bit, int64_t b, int64_t R, int64_t HC, int64_t r0, int64_t r1) {
+  f.check(y ? y + (b * R + r0) * HC : nullptr, (r1 - r0) * HC, bit);
+}
+
+// Forward key reduction of one group (b, rows [r0, r1)): acc [H, D, Dv + 1] (double) = this group's
+// sum of [phi(k) v^T | phi(k)].
+template <typename T>
+void kv_group(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, int64_t b, int64_t r0, int64_t r1,
+              double* acc) {
+  const int64_t D = d.D, Dv = d.Dv, Dv1 = Dv + 1, H = d.H, HD = H * D, HDv = H * Dv;
+  Eigen::Map<Mat<double>> A(acc, H * D, Dv1);
+  A.setZero();
+  for (int64_t c0 = r0; c0 < r1; c0 += kChunk) {
+    const int64_t c1 = std::min(r1, c0 + kChunk), n = c1 - c0;
+    Prefetch pf;
+    pf.next(s.k, d.B, b, s.R, HD, c1);
+    pf.next(s.v, d.B, b, s.R, HDv, c1);
+    phi_chunk(w, f, s.k, s.bit_k, s.mask, b, s.R, HD, c0, c1);
+    check_chunk(f, s.v, s.bit_v, b, s.R, HDv, c0, c1);
+    const T* V = s.v + (b * s.R + c0) * HDv;
+    for (int64_t h = 0; h < H; ++h) {
+      pf.step(h, H);
+      const T* K = w.X.data() + h * D;
+      w.part.setZero();
+      xty(K, HD, V + h * Dv, HDv, n, D, Dv, w.part.data());
+      std::fill(w.ks.begin(), w.ks.end(), T(0));
+      weighted_rowsum(K, HD, n, D, static_cast<const T*>(nullptr), 0, w.ks.data());
+      A.block(h * D, 0, D, Dv) += w.part.template cast<double>();
+      for (int64_t k = 0; k < D; ++k) A(h * D + k, Dv) += w.ks[k];
     }
-    w.idx[n++] = r;
   }
-  return n;
 }
 
+// Forward outputs of one query chunk (b, rows [r0, r1)); Wq[h] [D, NA Dv + zpad] (see zpad).
 template <typename T>
-void zero_masked_rows(const OutTok<T>& o, const bool* mask, int64_t b, int64_t h, int64_t r0, int64_t r1) {
-  if (!mask) return;
-  for (int64_t r = r0; r < r1; ++r)
-    if (!valid(mask, b, o.R, r)) std::memset(o.row(b, r, h), 0, sizeof(T) * o.C);
-}
-
-// kva [D, Dv + 1] = [sum_s phi(k_s) v_s^T | sum_s phi(k_s)] over valid s, for head (b, h).
-template <typename T>
-void kv_reduce(Work<T>& w, const Tok<T>& k, const Tok<T>& v, const bool* mask, int64_t b, int64_t h, T* kva) {
-  const int64_t D = k.C, Dv1 = v.C + 1;
-  auto acc = w.acc.leftCols(Dv1);
-  acc.setZero();
-  auto part = w.part.leftCols(Dv1);
-  for (int64_t r0 = 0; r0 < k.R; r0 += kBlock) {
-    const int64_t n = gather(w, k, &v, mask, b, h, r0, std::min(k.R, r0 + kBlock));
-    if (n == 0) continue;
-    apply_phi(w.X, n, static_cast<Mat<T>*>(nullptr));
-    part.noalias() = w.X.topRows(n).transpose() * w.Va.topRows(n);
-    acc += part.template cast<double>();
-  }
-  MapMat<T>(kva, D, Dv1) = acc.template cast<T>();
-}
-
-// Row outputs of n_attn attentions sharing the queries q: out[a] = phi(q) KV_a / (phi(q) . Ksum_a + eps),
-// W = [KVa_0 | KVa_1 | ...]  [D, n_attn * (Dv + 1)].
-template <typename T>
-void query_forward(Work<T>& w, const Tok<T>& q, const bool* mask, int64_t b, int64_t h, const Mat<T>& W,
-                   const OutTok<T>* outs, int n_attn, T eps) {
-  const int64_t Dv = outs[0].C, Dv1 = Dv + 1;
-  for (int64_t r0 = 0; r0 < q.R; r0 += kBlock) {
-    const int64_t r1 = std::min(q.R, r0 + kBlock);
-    for (int a = 0; a < n_attn; ++a) zero_masked_rows(outs[a], mask, b, h, r0, r1);
-    const int64_t n = gather(w, q, static_cast<const Tok<T>*>(nullptr), mask, b, h, r0, r1);
-    if (n == 0) continue;
-    apply_phi(w.X, n, static_cast<Mat<T>*>(nullptr));
-    w.R.topRows(n).noalias() = w.X.topRows(n) * W;
+void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide<T>& s, const Mat<T>* Wq, int64_t b,
+                     int64_t r0, int64_t r1, bool stream) {
+  const int64_t D = d.D, Dv = d.Dv, H = d.H, HD = H * D, HDv = H * Dv, n = r1 - r0, nA = s.n_attn;
+  const int64_t NC = nA * Dv + zpad<T>(s.n_attn);
+  Prefetch pf;
+  pf.next(s.q, d.B, b, s.R, HD, r1);
+  phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, r0, r1);
+  T* R = w.R.data();
+  for (int64_t h = 0; h < H; ++h) {
+    pf.step(h, H);
+    xw(w.X.data() + h * D, HD, n, D, Wq[h].data(), NC, NC, R, NC);
     for (int64_t i = 0; i < n; ++i) {
-      const T* Ri = &w.R(i, 0);
-      for (int a = 0; a < n_attn; ++a) {
-        const T* num = Ri + a * Dv1;
-        const T inv = T(1) / (num[Dv] + eps);
-        T* o = outs[a].row(b, w.idx[i], h);
-        for (int64_t j = 0; j < Dv; ++j) o[j] = num[j] * inv;
+      const T* r = R + i * NC;
+      const bool ok = valid(s.mask, b * s.R + r0 + i);
+      for (int a = 0; a < nA; ++a) {
+        const T inv = ok ? T(1) / (r[nA * Dv + a] + eps) : T(0);
+        T* y = w.slab(a) + i * HDv + h * Dv;
+        const T* num = r + a * Dv;
+        for (int64_t j = 0; j < Dv; ++j) y[j] = num[j] * inv;
       }
     }
   }
+  for (int a = 0; a < nA; ++a) copy_out(s.out[a] + (b * s.R + r0) * HDv, w.slab(a), sizeof(T) * n * HDv, stream);
 }
 
-// Query side of the backward for n_attn attentions sharing q (W, outs as in query_forward; grads[a] nullptr =
-// zero gradient).  Writes dq for head (b, h) and returns in w.acc [D, n_attn * (Dv + 1)] the gradients of
-// each attention's KVa (zero blocks for absent gradients).
+// Per-head backward operands of a query side (active attentions c = 0 .. n_act-1 only):
+//   Wq [D, NA Dv + zpad] as in the forward (its Ksum block gives z), and
+//   Wb [n_act (Dv + 1), D] = [KV_c^T ... ; Ksum_c^T ...], so that dphi(q) = [dn_c ... | dz_c ...] Wb.
 template <typename T>
-void query_backward(Work<T>& w, const Tok<T>& q, const bool* mask, int64_t b, int64_t h, const Mat<T>& W,
-                    const Tok<T>* outs, const Tok<T>* grads, int n_attn, T eps, const OutTok<T>& dq) {
-  const int64_t D = q.C, Dv = outs[0].C, Dv1 = Dv + 1;
-  w.acc.setZero();
-  // Active attentions (present gradient), packed: Wa = [KVa_a ...], Ks = [Ksum_a ...].
-  int act[2], n_act = 0;
-  for (int a = 0; a < n_attn; ++a)
-    if (grads[a].p) act[n_act++] = a;
-  if (n_act == 0) {
-    for (int64_t r = 0; r < q.R; ++r) std::memset(dq.row(b, r, h), 0, sizeof(T) * D);
-    return;
-  }
-  Mat<T> Wa(D, n_act * Dv1), Ks(D, n_act);
-  for (int c = 0; c < n_act; ++c) {
-    Wa.middleCols(c * Dv1, Dv1) = W.middleCols(act[c] * Dv1, Dv1);
-    Ks.col(c) = W.col(act[c] * Dv1 + Dv);
-  }
-  auto dN = w.dN.leftCols(n_act * Dv1);
-  auto part = w.part.leftCols(n_act * Dv1);
-  auto acc = w.acc.leftCols(n_act * Dv1);
-  auto Z = w.Z.leftCols(n_act);
-  auto dX = w.dX.leftCols(D);
-  for (int64_t r0 = 0; r0 < q.R; r0 += kBlock) {
-    const int64_t r1 = std::min(q.R, r0 + kBlock);
-    zero_masked_rows(dq, mask, b, h, r0, r1);
-    const int64_t n = gather(w, q, static_cast<const Tok<T>*>(nullptr), mask, b, h, r0, r1);
-    if (n == 0) continue;
-    apply_phi(w.X, n, &w.P);
-    Z.topRows(n).noalias() = w.X.topRows(n) * Ks;
-    for (int64_t i = 0; i < n; ++i) {
-      for (int c = 0; c < n_act; ++c) {
-        const T* g = grads[act[c]].row(b, w.idx[i], h);
-        const T* o = outs[act[c]].row(b, w.idx[i], h);
-        T* d = &dN(i, c * Dv1);
-        const T inv = T(1) / (Z(i, c) + eps);
-        T dot = 0;
-        for (int64_t j = 0; j < Dv; ++j) {
-          dot += g[j] * o[j];
-          d[j] = g[j] * inv;
+struct QueryOperands {
+  std::vector<Mat<T>> Wq, Wb;
+};
+
+// Backward of one query group (b, rows [r0, r1)): writes dq for those rows and acc [H, D, NA (Dv + 1)]
+// (double) = this group's gradient of each attention's [KV | Ksum] (zero blocks for absent gradients).
+template <typename T>
+void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide<T>& s, const QueryOperands<T>& op,
+                     int64_t b, int64_t r0, int64_t r1, double* acc, bool stream) {
+  const int64_t D = d.D, Dv = d.Dv, Dv1 = Dv + 1, H = d.H, HD = H * D, HDv = H * Dv, nA = s.n_attn;
+  const int64_t NCq = nA * Dv + zpad<T>(s.n_attn), ZP = zpad<T>(s.n_attn);
+  Eigen::Map<Mat<double>> A(acc, H * D, nA * Dv1);
+  A.setZero();
+  int act[2], n_act = 0;  // attentions with a gradient
+  for (int a = 0; a < nA; ++a)
+    if (s.grad[a]) act[n_act++] = a;
+  const int64_t Kb = n_act * Dv1;  // dN row: [dn_0 .. | dz_0 ..]
+  for (int64_t c0 = r0; c0 < r1; c0 += kChunk) {
+    const int64_t c1 = std::min(r1, c0 + kChunk), n = c1 - c0;
+    T* dq = s.dq + (b * s.R + c0) * HD;
+    if (n_act == 0) {
+      check_chunk(f, s.q, s.bit_q, b, s.R, HD, c0, c1);
+      for (int a = 0; a < nA; ++a) check_chunk(f, s.out_in[a], s.bit_out[a], b, s.R, HDv, c0, c1);
+      std::memset(dq, 0, sizeof(T) * n * HD);
+      continue;
+    }
+    Prefetch pf;
+    pf.next(s.q, d.B, b, s.R, HD, c1);
+    for (int c = 0; c < n_act; ++c) {
+      pf.next(s.out_in[act[c]], d.B, b, s.R, HDv, c1);
+      pf.next(s.grad[act[c]], d.B, b, s.R, HDv, c1);
+    }
+    for (int a = 0; a < nA; ++a) {
+      check_chunk(f, s.out_in[a], s.bit_out[a], b, s.R, HDv, c0, c1);
+      check_chunk(f, s.grad[a], s.bit_grad[a], b, s.R, HDv, c0, c1);
+    }
+    phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, c0, c1);
+    T* dN = w.dN.data();
+    T* R = w.R.data();
+    for (int64_t h = 0; h < H; ++h) {
+      pf.step(h, H);
+      const T* Q = w.X.data() + h * D;
+      // z_a = phi(q) . Ksum_a  ->  R[:, a]
+      xw(Q, HD, n, D, op.Wq[h].data() + nA * Dv, NCq, ZP, R, ZP);
+      for (int64_t i = 0; i < n; ++i) {
+        const bool ok = valid(s.mask, b * s.R + c0 + i);
+        const int64_t o = ((b * s.R + c0 + i) * H + h) * Dv;
+        T* dn = dN + i * Kb;
+        for (int c = 0; c < n_act; ++c) {
+          const T inv = ok ? T(1) / (R[i * ZP + act[c]] + eps) : T(0);
+          const T* g = s.grad[act[c]] + o;
+          const T* y = s.out_in[act[c]] + o;
+          T dot = 0;
+          for (int64_t j = 0; j < Dv; ++j) {
+            dot += g[j] * y[j];
+            dn[c * Dv + j] = g[j] * inv;
+          }
+          dn[n_act * Dv + c] = -dot * inv;
         }
-        d[Dv] = -dot * inv;
+      }
+      // dphi(q) = dN Wb;  dq = dphi(q) * phi'(q)
+      xw(dN, Kb, n, Kb, op.Wb[h].data(), D, D, R, D);
+      for (int64_t i = 0; i < n; ++i) {
+        const T* x = Q + i * HD;
+        const T* g = R + i * D;
+        T* y = w.slab(0) + i * HD + h * D;
+        for (int64_t k = 0; k < D; ++k) y[k] = g[k] * std::min(x[k], T(1));
+      }
+      // dKV_a += phi(q)^T dn_a,  dKsum_a += phi(q)^T dz_a
+      for (int c = 0; c < n_act; ++c) {
+        w.part.setZero();
+        xty(Q, HD, dN + c * Dv, Kb, n, D, Dv, w.part.data());
+        std::fill(w.ks.begin(), w.ks.end(), T(0));
+        weighted_rowsum(Q, HD, n, D, dN + n_act * Dv + c, Kb, w.ks.data());
+        A.block(h * D, act[c] * Dv1, D, Dv) += w.part.template cast<double>();
+        for (int64_t k = 0; k < D; ++k) A(h * D + k, act[c] * Dv1 + Dv) += w.ks[k];
       }
     }
-    dX.topRows(n).noalias() = dN.topRows(n) * Wa.transpose();
-    for (int64_t i = 0; i < n; ++i) {
-      T* o = dq.row(b, w.idx[i], h);
-      const T* x = &dX(i, 0);
-      const T* p = &w.P(i, 0);
-      for (int64_t d = 0; d < D; ++d) o[d] = x[d] * p[d];
-    }
-    part.noalias() = w.X.topRows(n).transpose() * dN.topRows(n);
-    acc += part.template cast<double>();
-  }
-  // Unpack the active blocks into their attention's slot (from the last, so no block is overwritten early).
-  for (int c = n_act - 1; c >= 0; --c) {
-    if (act[c] != c) {
-      w.acc.middleCols(act[c] * Dv1, Dv1) = w.acc.middleCols(c * Dv1, Dv1);
-      w.acc.middleCols(c * Dv1, Dv1).setZero();
-    }
+    copy_out(dq, w.slab(0), sizeof(T) * n * HD, stream);
   }
 }
 
-// Key/value side of the backward for head (b, h): from dKVa [D, Dv + 1] (gradient of [KV | Ksum]) writes
-// dk = ([v | 1] dKVa^T) * phi'(k), dv = phi(k) dKV.
+// Per-head backward operands of a key side: dKVT [Dv, D] = dKV^T, dKV [D, Dv], dKs [D] (gradient of Ksum).
 template <typename T>
-void key_backward(Work<T>& w, const Tok<T>& k, const Tok<T>& v, const bool* mask, int64_t b, int64_t h,
-                  const Mat<T>& dKVa, const OutTok<T>& dk, const OutTok<T>& dv) {
-  const int64_t D = k.C, Dv = v.C;
-  auto dX = w.dX.leftCols(D);
-  auto dV = w.R.leftCols(Dv);
-  for (int64_t r0 = 0; r0 < k.R; r0 += kBlock) {
-    const int64_t r1 = std::min(k.R, r0 + kBlock);
-    zero_masked_rows(dk, mask, b, h, r0, r1);
-    zero_masked_rows(dv, mask, b, h, r0, r1);
-    const int64_t n = gather(w, k, &v, mask, b, h, r0, r1);
-    if (n == 0) continue;
-    apply_phi(w.X, n, &w.P);
-    dX.topRows(n).noalias() = w.Va.topRows(n) * dKVa.transpose();
-    dV.topRows(n).noalias() = w.X.topRows(n) * dKVa.leftCols(Dv);
+struct KeyOperands {
+  std::vector<Mat<T>> dKVT, dKV, dKs;
+};
+
+// Backward of one key chunk (b, rows [r0, r1)): dk = (v dKV^T + dKsum) * phi'(k), dv = phi(k) dKV.
+template <typename T>
+void key_bwd_chunk(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, const KeyOperands<T>& op, int64_t b,
+                   int64_t r0, int64_t r1, bool stream) {
+  const int64_t D = d.D, Dv = d.Dv, H = d.H, HD = H * D, HDv = H * Dv, n = r1 - r0;
+  Prefetch pf;
+  pf.next(s.k, d.B, b, s.R, HD, r1);
+  pf.next(s.v, d.B, b, s.R, HDv, r1);
+  phi_chunk(w, f, s.k, s.bit_k, s.mask, b, s.R, HD, r0, r1);
+  check_chunk(f, s.v, s.bit_v, b, s.R, HDv, r0, r1);
+  const T* V = s.v + (b * s.R + r0) * HDv;
+  T* R = w.R.data();
+  for (int64_t h = 0; h < H; ++h) {
+    pf.step(h, H);
+    const T* K = w.X.data() + h * D;
+    xw(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, R, D);
+    const T* dks = op.dKs[h].data();
     for (int64_t i = 0; i < n; ++i) {
-      T* ok = dk.row(b, w.idx[i], h);
-      T* ov = dv.row(b, w.idx[i], h);
-      const T* x = &dX(i, 0);
-      const T* p = &w.P(i, 0);
-      for (int64_t d = 0; d < D; ++d) ok[d] = x[d] * p[d];
-      const T* y = &dV(i, 0);
-      for (int64_t j = 0; j < Dv; ++j) ov[j] = y[j];
+      const T* x = K + i * HD;
+      const T* g = R + i * D;
+      T* y = w.slab(0) + i * HD + h * D;
+      for (int64_t k = 0; k < D; ++k) y[k] = (g[k] + dks[k]) * std::min(x[k], T(1));
     }
+    xw(K, HD, n, D, op.dKV[h].data(), Dv, Dv, w.slab(1) + h * Dv, HDv);
   }
+  copy_out(s.dk + (b * s.R + r0) * HD, w.slab(0), sizeof(T) * n * HD, stream);
+  copy_out(s.dv + (b * s.R + r0) * HDv, w.slab(1), sizeof(T) * n * HDv, stream);
 }
 
-// Runs body(state, bh) for bh in [0, BH) on up to num_threads threads (<= 0: the OpenMP default), one
-// body.make_state() per thread.  Each (batch, head) is done by one thread start to end, so the results do not
-// depend on the thread count.
-template <typename F>
-void for_each_head(int64_t BH, int num_threads, F&& body) {
+// Runs f(work, item) for item in [0, n) on up to num_threads threads (<= 0: OpenMP default), one Work per
+// thread.  Items write disjoint outputs, so the schedule does not affect the results; it is static (each
+// thread a contiguous run of items), so that the chunk a thread prefetches is usually its next one.
+template <typename T, typename F>
+void parallel_items(const Dims& d, int64_t n, int num_threads, F&& f) {
 #ifdef _OPENMP
   const int64_t want = num_threads > 0 ? num_threads : omp_get_max_threads();
 #else
   const int64_t want = 1;
 #endif
-  const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(want, BH)));
+  const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(want, n)));
   (void)nt;
+  if (n == 0) return;
 #pragma omp parallel num_threads(nt)
   {
-    auto state = body.make_state();
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t bh = 0; bh < BH; ++bh) body(state, bh);
+    Work<T> w(d);
+#pragma omp for schedule(static)
+    for (int64_t i = 0; i < n; ++i) f(w, i);
+    store_fence();
   }
+}
+
+// (side, batch, unit) of a flat work-item index over several sides, each split in units of `unit` rows.
+struct ItemMap {
+  std::vector<int64_t> start, per_b;  // first item and items per batch element of each side
+  int64_t total = 0;
+  template <typename Side>
+  ItemMap(const Side* sides, int n, int64_t B, int64_t unit) {
+    for (int i = 0; i < n; ++i) {
+      start.push_back(total);
+      per_b.push_back(ceil_div(sides[i].R, unit));
+      total += B * per_b.back();
+    }
+  }
+  void locate(int64_t item, int* side, int64_t* b, int64_t* u) const {
+    int s = static_cast<int>(start.size()) - 1;
+    while (item < start[s]) --s;
+    *side = s;
+    *b = (item - start[s]) / per_b[s];
+    *u = (item - start[s]) % per_b[s];
+  }
+};
+
+// Wq[h] of query side q, batch b (see zpad) from the [B, H, D, Dv + 1] kv tensors of its key sides.
+template <typename T>
+std::vector<Mat<T>> query_operand(const Dims& d, const QuerySide<T>& q, const T* const* kv, int64_t b) {
+  const int64_t D = d.D, Dv = d.Dv, Dv1 = Dv + 1, nA = q.n_attn;
+  std::vector<Mat<T>> W(d.H, Mat<T>::Zero(D, nA * Dv + zpad<T>(q.n_attn)));
+  for (int64_t h = 0; h < d.H; ++h)
+    for (int a = 0; a < nA; ++a) {
+      const CMapMat<T> KVa(kv[q.key[a]] + (b * d.H + h) * D * Dv1, D, Dv1);
+      W[h].middleCols(a * Dv, Dv) = KVa.leftCols(Dv);
+      W[h].col(nA * Dv + a) = KVa.col(Dv);
+    }
+  return W;
+}
+
+template <typename T>
+uint32_t forward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const QuerySide<T>* queries, int nq,
+                 int num_threads) {
+  const int64_t B = d.B, H = d.H, D = d.D, Dv1 = d.Dv + 1, HK = H * D * Dv1;
+  Flags flags;
+  // 1. Key reductions: one double partial per (side, b, group), summed in group order.
+  const int64_t G = kChunk * kGroup;
+  const ItemMap groups(keys, nk, B, G);
+  std::vector<double> partial(static_cast<size_t>(groups.total * HK));
+  parallel_items<T>(d, groups.total, num_threads, [&](Work<T>& w, int64_t item) {
+    int s;
+    int64_t b, g;
+    groups.locate(item, &s, &b, &g);
+    kv_group(w, flags, d, keys[s], b, g * G, std::min(keys[s].R, (g + 1) * G), partial.data() + item * HK);
+  });
+  for (int s = 0; s < nk; ++s) {
+    for (int64_t b = 0; b < B; ++b) {
+      Mat<double> sum = Mat<double>::Zero(H * D, Dv1);
+      for (int64_t g = 0; g < groups.per_b[s]; ++g)
+        sum += Eigen::Map<Mat<double>>(partial.data() + (groups.start[s] + b * groups.per_b[s] + g) * HK, H * D,
+                                       Dv1);
+      MapMat<T>(keys[s].kv_out + b * HK, H * D, Dv1) = sum.template cast<T>();
+    }
+  }
+  // 2. Query rows, chunk by chunk.
+  const T* kv[2] = {keys[0].kv_out, nk > 1 ? keys[1].kv_out : nullptr};
+  std::vector<std::vector<Mat<T>>> Wq(nq * B);
+  for (int s = 0; s < nq; ++s)
+    for (int64_t b = 0; b < B; ++b) Wq[s * B + b] = query_operand(d, queries[s], kv, b);
+  const ItemMap chunks(queries, nq, B, kChunk);
+  parallel_items<T>(d, chunks.total, num_threads, [&](Work<T>& w, int64_t item) {
+    int s;
+    int64_t b, c;
+    chunks.locate(item, &s, &b, &c);
+    const QuerySide<T>& q = queries[s];
+    query_fwd_chunk(w, flags, d, eps, q, Wq[s * B + b].data(), b, c * kChunk, std::min(q.R, (c + 1) * kChunk),
+                    B * q.R * H * d.Dv * int64_t(sizeof(T)) >= kStreamBytes);
+  });
+  return flags.bits.load();
+}
+
+template <typename T>
+uint32_t backward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const QuerySide<T>* queries, int nq,
+                  int num_threads) {
+  const int64_t B = d.B, H = d.H, D = d.D, Dv = d.Dv, Dv1 = Dv + 1, HK = H * D * Dv1;
+  Flags flags;
+  // Query operands.
+  const T* kv[2] = {keys[0].kv_in, nk > 1 ? keys[1].kv_in : nullptr};
+  std::vector<QueryOperands<T>> qop(nq * B);
+  for (int s = 0; s < nq; ++s) {
+    const QuerySide<T>& q = queries[s];
+    int act[2], n_act = 0;
+    for (int a = 0; a < q.n_attn; ++a)
+      if (q.grad[a]) act[n_act++] = a;
+    for (int64_t b = 0; b < B; ++b) {
+      QueryOperands<T>& op = qop[s * B + b];
+      op.Wq = query_operand(d, q, kv, b);
+      op.Wb.assign(H, Mat<T>(n_act * Dv1, D));
+      for (int64_t h = 0; h < H; ++h)
+        for (int c = 0; c < n_act; ++c) {
+          const CMapMat<T> KVa(kv[q.key[act[c]]] + (b * H + h) * D * Dv1, D, Dv1);
+          op.Wb[h].middleRows(c * Dv, Dv) = KVa.leftCols(Dv).transpose();
+          op.Wb[h].row(n_act * Dv + c) = KVa.col(Dv).transpose();
+        }
+    }
+  }
+  // 1. Query groups: dq, and double partials of each attention's d[KV | Ksum].
+  const int64_t G = kChunk * kGroup;
+  const ItemMap groups(queries, nq, B, G);
+  std::vector<int64_t> pstart(nq + 1, 0);  // partial offsets: side s items hold n_attn * HK doubles
+  for (int s = 0; s < nq; ++s) pstart[s + 1] = pstart[s] + B * groups.per_b[s] * queries[s].n_attn * HK;
+  std::vector<double> partial(static_cast<size_t>(pstart[nq]));
+  parallel_items<T>(d, groups.total, num_threads, [&](Work<T>& w, int64_t item) {
+    int s;
+    int64_t b, g;
+    groups.locate(item, &s, &b, &g);
+    const QuerySide<T>& q = queries[s];
+    double* acc = partial.data() + pstart[s] + (b * groups.per_b[s] + g) * q.n_attn * HK;
+    query_bwd_group(w, flags, d, eps, q, qop[s * B + b], b, g * G, std::min(q.R, (g + 1) * G), acc,
+                    B * q.R * H * D * int64_t(sizeof(T)) >= kStreamBytes);
+  });
+  // 2. Sum the partials into each key side's operands, in a fixed order.
+  std::vector<KeyOperands<T>> kop(nk * B);
+  for (int k = 0; k < nk; ++k) {
+    for (int64_t b = 0; b < B; ++b) {
+      Mat<double> sum = Mat<double>::Zero(H * D, Dv1);
+      for (int s = 0; s < nq; ++s) {
+        const QuerySide<T>& q = queries[s];
+        for (int a = 0; a < q.n_attn; ++a) {
+          if (q.key[a] != k) continue;
+          for (int64_t g = 0; g < groups.per_b[s]; ++g) {
+            Eigen::Map<const Mat<double>> P(partial.data() + pstart[s] + (b * groups.per_b[s] + g) * q.n_attn * HK,
+                                            H * D, q.n_attn * Dv1);
+            sum += P.middleCols(a * Dv1, Dv1);
+          }
+        }
+      }
+      KeyOperands<T>& op = kop[k * B + b];
+      op.dKVT.resize(H), op.dKV.resize(H), op.dKs.resize(H);
+      for (int64_t h = 0; h < H; ++h) {
+        op.dKV[h] = sum.block(h * D, 0, D, Dv).template cast<T>();
+        op.dKVT[h] = op.dKV[h].transpose();
+        op.dKs[h] = sum.block(h * D, Dv, D, 1).template cast<T>();
+      }
+    }
+  }
+  // 3. Key chunks: dk, dv.
+  const ItemMap chunks(keys, nk, B, kChunk);
+  parallel_items<T>(d, chunks.total, num_threads, [&](Work<T>& w, int64_t item) {
+    int s;
+    int64_t b, c;
+    chunks.locate(item, &s, &b, &c);
+    const KeySide<T>& k = keys[s];
+    key_bwd_chunk(w, flags, d, k, kop[s * B + b], b, c * kChunk, std::min(k.R, (c + 1) * kChunk),
+                  B * k.R * H * D * int64_t(sizeof(T)) >= kStreamBytes);
+  });
+  return flags.bits.load();
 }
 
 }  // namespace
 
 template <typename T>
-void linear_attention_forward(const T* q, const T* k, const T* v, const bool* q_mask, const bool* kv_mask,
-                              int64_t B, int64_t L, int64_t S, int64_t H, int64_t D, int64_t Dv, T eps, T* out,
-                              T* kv, int num_threads) {
-  const Tok<T> tq{q, L, H, D}, tk{k, S, H, D}, tv{v, S, H, Dv};
-  const OutTok<T> to{out, L, H, Dv};
-  const int64_t Dv1 = Dv + 1;
-  struct Body {
-    const Tok<T>&tq, &tk, &tv;
-    const OutTok<T>& to;
-    const bool *qm, *km;
-    int64_t H, D, Dv;
-    T eps;
-    T* kv;
-    Work<T> make_state() const { return Work<T>(D, Dv, 1); }
-    void operator()(Work<T>& w, int64_t bh) const {
-      const int64_t b = bh / H, h = bh % H, Dv1 = Dv + 1;
-      T* kva = kv + bh * D * Dv1;
-      kv_reduce(w, tk, tv, km, b, h, kva);
-      const Mat<T> W = CMapMat<T>(kva, D, Dv1);
-      query_forward(w, tq, qm, b, h, W, &to, 1, eps);
-    }
-  } body{tq, tk, tv, to, q_mask, kv_mask, H, D, Dv, eps, kv};
-  (void)Dv1;
-  for_each_head(B * H, num_threads, body);
+uint32_t linear_attention_forward(const T* q, const T* k, const T* v, const bool* q_mask, const bool* kv_mask,
+                                  int64_t B, int64_t L, int64_t S, int64_t H, int64_t D, int64_t Dv, T eps, T* out,
+                                  T* kv, int num_threads) {
+  const Dims d{B, H, D, Dv};
+  KeySide<T> ks{k, v, kv_mask, S, 1, 2, kv, nullptr, nullptr, nullptr};
+  QuerySide<T> qs{q, q_mask, L, 0, 1, {0, 0}, {out, nullptr}, {nullptr, nullptr}, {nullptr, nullptr},
+                  {0, 0},    {0, 0}, nullptr};
+  return forward(d, eps, &ks, 1, &qs, 1, num_threads);
 }
 
 template <typename T>
-void linear_attention_backward(const T* q, const T* k, const T* v, const bool* q_mask, const bool* kv_mask,
-                               const T* out, const T* kv, const T* grad_out, int64_t B, int64_t L, int64_t S,
-                               int64_t H, int64_t D, int64_t Dv, T eps, T* dq, T* dk, T* dv, int num_threads) {
-  const Tok<T> tq{q, L, H, D}, tk{k, S, H, D}, tv{v, S, H, Dv}, to{out, L, H, Dv}, tg{grad_out, L, H, Dv};
-  const OutTok<T> tdq{dq, L, H, D}, tdk{dk, S, H, D}, tdv{dv, S, H, Dv};
-  struct Body {
-    const Tok<T>&tq, &tk, &tv, &to, &tg;
-    const OutTok<T>&tdq, &tdk, &tdv;
-    const bool *qm, *km;
-    int64_t H, D, Dv;
-    T eps;
-    const T* kv;
-    Work<T> make_state() const { return Work<T>(D, Dv, 1); }
-    void operator()(Work<T>& w, int64_t bh) const {
-      const int64_t b = bh / H, h = bh % H, Dv1 = Dv + 1;
-      const Mat<T> W = CMapMat<T>(kv + bh * D * Dv1, D, Dv1);
-      query_backward(w, tq, qm, b, h, W, &to, &tg, 1, eps, tdq);
-      const Mat<T> dKVa = w.acc.template cast<T>();
-      key_backward(w, tk, tv, km, b, h, dKVa, tdk, tdv);
-    }
-  } body{tq, tk, tv, to, tg, tdq, tdk, tdv, q_mask, kv_mask, H, D, Dv, eps, kv};
-  for_each_head(B * H, num_threads, body);
+uint32_t linear_attention_backward(const T* q, const T* k, const T* v, const bool* q_mask, const bool* kv_mask,
+                                   const T* out, const T* kv, const T* grad_out, int64_t B, int64_t L, int64_t S,
+                                   int64_t H, int64_t D, int64_t Dv, T eps, T* dq, T* dk, T* dv, int num_threads) {
+  const Dims d{B, H, D, Dv};
+  KeySide<T> ks{k, v, kv_mask, S, 1, 2, nullptr, kv, dk, dv};
+  QuerySide<T> qs{q, q_mask, L, 0, 1, {0, 0}, {nullptr, nullptr}, {out, nullptr}, {grad_out, nullptr},
+                  {3, 0},    {5, 0}, dq};
+  return backward(d, eps, &ks, 1, &qs, 1, num_threads);
 }
 
 template <typename T>
-void io_attention_forward(const T* q_i, const T* k_i, const T* v_i, const T* q_o, const T* k_o, const T* v_o,
-                          const bool* mask_i, const bool* mask_o, int64_t B, int64_t N, int64_t M, int64_t H,
-                          int64_t D, int64_t Dv, T eps, T* self_i, T* cross_i, T* self_o, T* cross_o, T* kv_i,
-                          T* kv_o, int num_threads) {
-  const Tok<T> tqi{q_i, N, H, D}, tki{k_i, N, H, D}, tvi{v_i, N, H, Dv};
-  const Tok<T> tqo{q_o, M, H, D}, tko{k_o, M, H, D}, tvo{v_o, M, H, Dv};
-  const OutTok<T> outs_i[2] = {{self_i, N, H, Dv}, {cross_i, N, H, Dv}};
-  const OutTok<T> outs_o[2] = {{self_o, M, H, Dv}, {cross_o, M, H, Dv}};
-  struct Body {
-    const Tok<T>&tqi, &tki, &tvi, &tqo, &tko, &tvo;
-    const OutTok<T>*outs_i, *outs_o;
-    const bool *mi, *mo;
-    int64_t H, D, Dv;
-    T eps;
-    T *kv_i, *kv_o;
-    Work<T> make_state() const { return Work<T>(D, Dv, 2); }
-    void operator()(Work<T>& w, int64_t bh) const {
-      const int64_t b = bh / H, h = bh % H, Dv1 = Dv + 1;
-      T* kvai = kv_i + bh * D * Dv1;
-      T* kvao = kv_o + bh * D * Dv1;
-      kv_reduce(w, tki, tvi, mi, b, h, kvai);
-      kv_reduce(w, tko, tvo, mo, b, h, kvao);
-      Mat<T> W(D, 2 * Dv1);
-      W.leftCols(Dv1) = CMapMat<T>(kvai, D, Dv1);
-      W.rightCols(Dv1) = CMapMat<T>(kvao, D, Dv1);
-      query_forward(w, tqi, mi, b, h, W, outs_i, 2, eps);  // [self_i | cross_i]
-      W.leftCols(Dv1) = CMapMat<T>(kvao, D, Dv1);
-      W.rightCols(Dv1) = CMapMat<T>(kvai, D, Dv1);
-      query_forward(w, tqo, mo, b, h, W, outs_o, 2, eps);  // [self_o | cross_o]
-    }
-  } body{tqi, tki, tvi, tqo, tko, tvo, outs_i, outs_o, mask_i, mask_o, H, D, Dv, eps, kv_i, kv_o};
-  for_each_head(B * H, num_threads, body);
+uint32_t io_attention_forward(const T* q_i, const T* k_i, const T* v_i, const T* q_o, const T* k_o, const T* v_o,
+                              const bool* mask_i, const bool* mask_o, int64_t B, int64_t N, int64_t M, int64_t H,
+                              int64_t D, int64_t Dv, T eps, T* self_i, T* cross_i, T* self_o, T* cross_o, T* kv_i,
+                              T* kv_o, int num_threads) {
+  const Dims d{B, H, D, Dv};
+  KeySide<T> ks[2] = {{k_i, v_i, mask_i, N, 1, 2, kv_i, nullptr, nullptr, nullptr},
+                      {k_o, v_o, mask_o, M, 4, 5, kv_o, nullptr, nullptr, nullptr}};
+  QuerySide<T> qs[2] = {
+      {q_i, mask_i, N, 0, 2, {0, 1}, {self_i, cross_i}, {nullptr, nullptr}, {nullptr, nullptr}, {0, 0}, {0, 0},
+       nullptr},
+      {q_o, mask_o, M, 3, 2, {1, 0}, {self_o, cross_o}, {nullptr, nullptr}, {nullptr, nullptr}, {0, 0}, {0, 0},
+       nullptr}};
+  return forward(d, eps, ks, 2, qs, 2, num_threads);
 }
 
 template <typename T>
-void io_attention_backward(const T* q_i, const T* k_i, const T* v_i, const T* q_o, const T* k_o, const T* v_o,
-                           const bool* mask_i, const bool* mask_o, const T* self_i, const T* cross_i,
-                           const T* self_o, const T* cross_o, const T* kv_i, const T* kv_o, const T* g_self_i,
-                           const T* g_cross_i, const T* g_self_o, const T* g_cross_o, int64_t B, int64_t N,
-                           int64_t M, int64_t H, int64_t D, int64_t Dv, T eps, T* dq_i, T* dk_i, T* dv_i, T* dq_o,
-                           T* dk_o, T* dv_o, int num_threads) {
-  const Tok<T> tqi{q_i, N, H, D}, tki{k_i, N, H, D}, tvi{v_i, N, H, Dv};
-  const Tok<T> tqo{q_o, M, H, D}, tko{k_o, M, H, D}, tvo{v_o, M, H, Dv};
-  const Tok<T> outs_i[2] = {{self_i, N, H, Dv}, {cross_i, N, H, Dv}};
-  const Tok<T> outs_o[2] = {{self_o, M, H, Dv}, {cross_o, M, H, Dv}};
-  const Tok<T> grads_i[2] = {{g_self_i, N, H, Dv}, {g_cross_i, N, H, Dv}};
-  const Tok<T> grads_o[2] = {{g_self_o, M, H, Dv}, {g_cross_o, M, H, Dv}};
-  const OutTok<T> tdqi{dq_i, N, H, D}, tdki{dk_i, N, H, D}, tdvi{dv_i, N, H, Dv};
-  const OutTok<T> tdqo{dq_o, M, H, D}, tdko{dk_o, M, H, D}, tdvo{dv_o, M, H, Dv};
-  struct Body {
-    const Tok<T>&tqi, &tki, &tvi, &tqo, &tko, &tvo;
-    const Tok<T>*outs_i, *outs_o, *grads_i, *grads_o;
-    const OutTok<T>&tdqi, &tdki, &tdvi, &tdqo, &tdko, &tdvo;
-    const bool *mi, *mo;
-    int64_t H, D, Dv;
-    T eps;
-    const T *kv_i, *kv_o;
-    Work<T> make_state() const { return Work<T>(D, Dv, 2); }
-    void operator()(Work<T>& w, int64_t bh) const {
-      const int64_t b = bh / H, h = bh % H, Dv1 = Dv + 1;
-      const auto KVi = CMapMat<T>(kv_i + bh * D * Dv1, D, Dv1);
-      const auto KVo = CMapMat<T>(kv_o + bh * D * Dv1, D, Dv1);
-      Mat<T> W(D, 2 * Dv1);
-      // Image queries: [self_i (keys i) | cross_i (keys o)].
-      W.leftCols(Dv1) = KVi;
-      W.rightCols(Dv1) = KVo;
-      query_backward(w, tqi, mi, b, h, W, outs_i, grads_i, 2, eps, tdqi);
-      Mat<double> dKVi = w.acc.leftCols(Dv1), dKVo = w.acc.rightCols(Dv1);
-      // Object queries: [self_o (keys o) | cross_o (keys i)].
-      W.leftCols(Dv1) = KVo;
-      W.rightCols(Dv1) = KVi;
-      query_backward(w, tqo, mo, b, h, W, outs_o, grads_o, 2, eps, tdqo);
-      dKVo += w.acc.leftCols(Dv1);
-      dKVi += w.acc.rightCols(Dv1);
-      key_backward(w, tki, tvi, mi, b, h, Mat<T>(dKVi.template cast<T>()), tdki, tdvi);
-      key_backward(w, tko, tvo, mo, b, h, Mat<T>(dKVo.template cast<T>()), tdko, tdvo);
-    }
-  } body{tqi,     tki,     tvi,  tqo,  tko,  tvo,  outs_i, outs_o, grads_i, grads_o, tdqi, tdki,
-         tdvi,    tdqo,    tdko, tdvo, mask_i, mask_o, H,    D,      Dv,      eps,  kv_i, kv_o};
-  for_each_head(B * H, num_threads, body);
+uint32_t io_attention_backward(const T* q_i, const T* k_i, const T* v_i, const T* q_o, const T* k_o, const T* v_o,
+                               const bool* mask_i, const bool* mask_o, const T* self_i, const T* cross_i,
+                               const T* self_o, const T* cross_o, const T* kv_i, const T* kv_o, const T* g_self_i,
+                               const T* g_cross_i, const T* g_self_o, const T* g_cross_o, int64_t B, int64_t N,
+                               int64_t M, int64_t H, int64_t D, int64_t Dv, T eps, T* dq_i, T* dk_i, T* dv_i,
+                               T* dq_o, T* dk_o, T* dv_o, int num_threads) {
+  const Dims d{B, H, D, Dv};
+  KeySide<T> ks[2] = {{k_i, v_i, mask_i, N, 1, 2, nullptr, kv_i, dk_i, dv_i},
+                      {k_o, v_o, mask_o, M, 4, 5, nullptr, kv_o, dk_o, dv_o}};
+  // Input bits: q_i 0, k_i 1, v_i 2, q_o 3, k_o 4, v_o 5, self_i 6, cross_i 7, self_o 8, cross_o 9,
+  // (kv_i 10, kv_o 11: checked by the caller), g_self_i 12, g_cross_i 13, g_self_o 14, g_cross_o 15.
+  QuerySide<T> qs[2] = {{q_i, mask_i, N, 0, 2, {0, 1}, {nullptr, nullptr}, {self_i, cross_i}, {g_self_i, g_cross_i},
+                         {6, 7}, {12, 13}, dq_i},
+                        {q_o, mask_o, M, 3, 2, {1, 0}, {nullptr, nullptr}, {self_o, cross_o}, {g_self_o, g_cross_o},
+                         {8, 9}, {14, 15}, dq_o}};
+  return backward(d, eps, ks, 2, qs, 2, num_threads);
 }
 
-#define PM_INSTANTIATE(T)                                                                                      \
-  template void linear_attention_forward<T>(const T*, const T*, const T*, const bool*, const bool*, int64_t,   \
-                                            int64_t, int64_t, int64_t, int64_t, int64_t, T, T*, T*, int);       \
-  template void linear_attention_backward<T>(const T*, const T*, const T*, const bool*, const bool*, const T*, \
-                                             const T*, const T*, int64_t, int64_t, int64_t, int64_t, int64_t,  \
-                                             int64_t, T, T*, T*, T*, int);                                     \
-  template void io_attention_forward<T>(const T*, const T*, const T*, const T*, const T*, const T*,            \
-                                        const bool*, const bool*, int64_t, int64_t, int64_t, int64_t, int64_t, \
-                                        int64_t, T, T*, T*, T*, T*, T*, T*, int);                              \
-  template void io_attention_backward<T>(const T*, const T*, const T*, const T*, const T*, const T*,           \
-                                         const bool*, const bool*, const T*, const T*, const T*, const T*,     \
-                                         const T*, const T*, const T*, const T*, const T*, const T*, int64_t,  \
-                                         int64_t, int64_t, int64_t, int64_t, int64_t, T, T*, T*, T*, T*, T*,   \
-                                         T*, int);
+#define PM_INSTANTIATE(T)                                                                                        \
+  template uint32_t linear_attention_forward<T>(const T*, const T*, const T*, const bool*, const bool*, int64_t, \
+                                                int64_t, int64_t, int64_t, int64_t, int64_t, T, T*, T*, int);     \
+  template uint32_t linear_attention_backward<T>(const T*, const T*, const T*, const bool*, const bool*,         \
+                                                 const T*, const T*, const T*, int64_t, int64_t, int64_t,        \
+                                                 int64_t, int64_t, int64_t, T, T*, T*, T*, int);                 \
+  template uint32_t io_attention_forward<T>(const T*, const T*, const T*, const T*, const T*, const T*,          \
+                                            const bool*, const bool*, int64_t, int64_t, int64_t, int64_t,        \
+                                            int64_t, int64_t, T, T*, T*, T*, T*, T*, T*, int);                   \
+  template uint32_t io_attention_backward<T>(const T*, const T*, const T*, const T*, const T*, const T*,         \
+                                             const bool*, const bool*, const T*, const T*, const T*, const T*,   \
+                                             const T*, const T*, const T*, const T*, const T*, const T*,         \
+                                             int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, T, T*, T*, T*, \
+                                             T*, T*, T*, int);
 
 PM_INSTANTIATE(float)
 PM_INSTANTIATE(double)
