@@ -122,20 +122,25 @@ struct QKV {
   py::ssize_t B, L, S, H, D, Dv;
 };
 
+// `rq`, `rk`: the letters of the query and key row counts in messages (L, S for one attention; N or M for the
+// image / object tensors of the IO-Layer).
 QKV qkv_args(const py::handle& q, const py::handle& k, const py::handle& v, const char* nq, const char* nk,
-             const char* nv, DType* dt, bool set_dtype) {
+             const char* nv, DType* dt, bool set_dtype, const char* rq = "L", const char* rk = "S") {
+  const std::string eq = std::string("[B, ") + rq + ", H, D]";
+  const std::string ek = std::string("[B, ") + rk + ", H, D] (B, H, D as " + nq + ")";
+  const std::string ev = std::string("[B, ") + rk + ", H, Dv] (B, " + rk + ", H as " + nk + ")";
   QKV r;
-  r.q = tensor4(q, nq, "[B, L, H, D]", dt, set_dtype);
-  expect_positive(r.q, {2, 3}, nq, "[B, L, H, D]");
+  r.q = tensor4(q, nq, eq.c_str(), dt, set_dtype);
+  expect_positive(r.q, {2, 3}, nq, eq.c_str());
   r.B = r.q.shape(0), r.L = r.q.shape(1), r.H = r.q.shape(2), r.D = r.q.shape(3);
-  r.k = tensor4(k, nk, "[B, S, H, D] (B, H, D as the queries)", dt, false);
-  pm::expect_dim(r.k, 0, r.B, nk, "[B, S, H, D] (B, H, D as the queries)");
-  pm::expect_dim(r.k, 2, r.H, nk, "[B, S, H, D] (B, H, D as the queries)");
-  pm::expect_dim(r.k, 3, r.D, nk, "[B, S, H, D] (B, H, D as the queries)");
+  r.k = tensor4(k, nk, ek.c_str(), dt, false);
+  pm::expect_dim(r.k, 0, r.B, nk, ek.c_str());
+  pm::expect_dim(r.k, 2, r.H, nk, ek.c_str());
+  pm::expect_dim(r.k, 3, r.D, nk, ek.c_str());
   r.S = r.k.shape(1);
-  r.v = tensor4(v, nv, "[B, S, H, Dv] (B, S, H as the keys)", dt, false);
-  expect_dims(r.v, {r.B, r.S, r.H}, nv, "[B, S, H, Dv] (B, S, H as the keys)");
-  expect_positive(r.v, {3}, nv, "[B, S, H, Dv] (B, S, H as the keys)");
+  r.v = tensor4(v, nv, ev.c_str(), dt, false);
+  expect_dims(r.v, {r.B, r.S, r.H}, nv, ev.c_str());
+  expect_positive(r.v, {3}, nv, ev.c_str());
   r.Dv = r.v.shape(3);
   return r;
 }
@@ -215,9 +220,9 @@ IO io_args(const py::handle& q_i, const py::handle& k_i, const py::handle& v_i, 
            const py::handle& k_o, const py::handle& v_o, const py::handle& mask_i, const py::handle& mask_o,
            DType* dt) {
   IO r;
-  r.i = qkv_args(q_i, k_i, v_i, "q_i", "k_i", "v_i", dt, true);
+  r.i = qkv_args(q_i, k_i, v_i, "q_i", "k_i", "v_i", dt, true, "N", "N");
   pm::expect_dim(r.i.k, 1, r.i.L, "k_i", "[B, N, H, D] (B, N, H, D as q_i)");
-  r.o = qkv_args(q_o, k_o, v_o, "q_o", "k_o", "v_o", dt, false);
+  r.o = qkv_args(q_o, k_o, v_o, "q_o", "k_o", "v_o", dt, false, "M", "M");
   const char* eo = "[B, M, H, D] (B, H, D as q_i)";
   pm::expect_dim(r.o.q, 0, r.i.B, "q_o", eo);
   pm::expect_dim(r.o.q, 2, r.i.H, "q_o", eo);

@@ -58,19 +58,8 @@ constexpr int64_t kGroup = 8;    // chunks per reduction task
 
 inline int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
-// True if none of p[0..n) is NaN or Inf (exponent bits all ones); branch-free so it vectorises.
 template <typename T>
-bool all_finite(const T* p, int64_t n) {
-  using U = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
-  const U e = sizeof(T) == 4 ? U(0x7f800000u) : U(0x7ff0000000000000ull);
-  U bad = 0;
-  for (int64_t i = 0; i < n; ++i) {
-    U u;
-    std::memcpy(&u, p + i, sizeof(U));
-    bad |= U((u & e) == e);
-  }
-  return bad == 0;
-}
+bool all_finite(const T* p, int64_t n);
 
 // Non-finite input flags (bit = input index in the public function's argument order).
 struct Flags {
@@ -193,13 +182,139 @@ constexpr int kMaxNP = 6;  // widest fast-path NC, in packets
 
 constexpr int block_rows(int np) { return std::max(1, std::min(8, (kRegs - np - 2) / np)); }
 
+// x - x is 0 for finite x and NaN for NaN/Inf, so a running sum of it is 0 iff all are finite.
+template <typename T>
+bool all_finite(const T* p, int64_t n) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>;
+  P acc = pset1<P>(T(0));
+  int64_t i = 0;
+  for (; i + PS <= n; i += PS) {
+    const P x = ploadu<P>(p + i);
+    acc = padd(acc, psub(x, x));
+  }
+  T s = predux(acc);
+  for (; i < n; ++i) s += p[i] - p[i];
+  return s == T(0);
+}
+
+// exp(x) for x <= 0 (float: Cephes expf polynomial, ~1 ulp, with the 2^m scale built directly in the
+// exponent bits, valid because m is in [-126, 0] after clamping x >= -87; exp(-87) ~ 1.6e-38 stands in for
+// anything smaller).  double: Eigen's pexp.
+template <typename P>
+P exp_nonpos(const P& x) {
+  return Eigen::internal::pexp(x);
+}
+#if !defined(EIGEN_DONT_VECTORIZE)
+template <>
+[[maybe_unused]] Packet<float> exp_nonpos<Packet<float>>(const Packet<float>& x_in) {
+  using namespace Eigen::internal;
+  using P = Packet<float>;
+  if constexpr (kPacket<float> == 1) {
+    return pexp(x_in);
+  } else {
+    using PI = typename unpacket_traits<P>::integer_packet;
+    const P x = pmax(x_in, pset1<P>(-87.0f));
+    const P m = pfloor(pmadd(x, pset1<P>(1.44269504088896341f), pset1<P>(0.5f)));
+    P r = pmadd(m, pset1<P>(-0.693359375f), x);
+    r = pmadd(m, pset1<P>(2.12194440e-4f), r);
+    P y = pset1<P>(1.9875691500e-4f);
+    y = pmadd(y, r, pset1<P>(1.3981999507e-3f));
+    y = pmadd(y, r, pset1<P>(8.3334519073e-3f));
+    y = pmadd(y, r, pset1<P>(4.1665795894e-2f));
+    y = pmadd(y, r, pset1<P>(1.6666665459e-1f));
+    y = pmadd(y, r, pset1<P>(5.0000001201e-1f));
+    y = pmadd(y, pmul(r, r), padd(r, pset1<P>(1.0f)));
+    const PI e = plogical_shift_left<23>(padd(pcast<P, PI>(m), pset1<PI>(127)));
+    return pmul(y, preinterpret<P>(e));
+  }
+}
+#endif
+
+// dst[:n] = phi(src[:n]) = max(x, 0) + exp(min(x, 0)); returns whether src is all finite (one pass).
+template <typename T>
+bool phi_finite(const T* src, T* dst, int64_t n) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>;
+  const P zero = pset1<P>(T(0));
+  P acc = zero;
+  int64_t i = 0;
+  if constexpr (PS > 1) {
+    for (; i + PS <= n; i += PS) {
+      const P x = ploadu<P>(src + i);
+      acc = padd(acc, psub(x, x));
+      pstoreu(dst + i, padd(pmax(x, zero), exp_nonpos(pmin(x, zero))));
+    }
+  }
+  T s = predux(acc);
+  for (; i < n; ++i) {
+    const T x = src[i];
+    s += x - x;
+    dst[i] = x > T(0) ? x + T(1) : std::exp(x);
+  }
+  return s == T(0);
+}
+
 template <typename T>
 using CStrided = Eigen::Map<const Mat<T>, 0, Eigen::OuterStride<>>;
 template <typename T>
 using Strided = Eigen::Map<Mat<T>, 0, Eigen::OuterStride<>>;
 
-template <typename T, int NP, int RB>
-void xw_fixed(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, T* Y, int64_t ys) {
+// Epilogues of xw_fixed: what to do with a finished output row (NP packets in registers).
+template <typename T>
+struct StoreRow {  // Y[i] = row
+  T* Y;
+  int64_t ys;
+  template <int NP>
+  void row(int64_t i, const Packet<T>* acc) const {
+    for (int p = 0; p < NP; ++p) Eigen::internal::pstoreu(Y + i * ys + p * kPacket<T>, acc[p]);
+  }
+};
+
+template <typename T>
+struct NormalizeRow {  // row = [num_0 | num_1 | z_0 z_1 0..]: out_a[i] = num_a * scale[i] / (z_a + eps)
+  T* out[2];
+  int64_t os;
+  const T* scale;  // 1 valid / 0 masked, per row
+  T eps;
+  int n_attn, npa;  // attentions, packets per attention
+  template <int NP>
+  void row(int64_t i, const Packet<T>* acc) const {
+    using namespace Eigen::internal;
+    using P = Packet<T>;
+    T z[kPacket<T>];
+    pstoreu(z, padd(acc[NP - 1], pset1<P>(eps)));
+    for (int a = 0; a < n_attn; ++a) {
+      const P inv = pset1<P>(scale[i] / z[a]);
+      for (int p = 0; p < npa; ++p) pstoreu(out[a] + i * os + p * kPacket<T>, pmul(acc[a * npa + p], inv));
+    }
+  }
+};
+
+template <typename T>
+struct DphiRow {  // out[i] = (row + add) * min(X[i], 1)   (the chain rule through phi; add nullable)
+  T* out;
+  int64_t os;
+  const T* X;
+  int64_t xs;
+  const T* add;
+  template <int NP>
+  void row(int64_t i, const Packet<T>* acc) const {
+    using namespace Eigen::internal;
+    using P = Packet<T>;
+    constexpr int PS = kPacket<T>;
+    const P one = pset1<P>(T(1));
+    for (int p = 0; p < NP; ++p) {
+      const P g = add ? padd(acc[p], ploadu<P>(add + p * PS)) : acc[p];
+      pstoreu(out + i * os + p * PS, pmul(g, pmin(ploadu<P>(X + i * xs + p * PS), one)));
+    }
+  }
+};
+
+template <typename T, int NP, int RB, typename Epi>
+void xw_fixed(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, const Epi& epi, int64_t i0) {
   using namespace Eigen::internal;
   using P = Packet<T>;
   constexpr int PS = kPacket<T>;
@@ -217,11 +332,26 @@ void xw_fixed(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t 
         for (int p = 0; p < NP; ++p) acc[r][p] = pmadd(xr, wk[p], acc[r][p]);
       }
     }
-    for (int r = 0; r < RB; ++r)
-      for (int p = 0; p < NP; ++p) pstoreu(Y + (i + r) * ys + p * PS, acc[r][p]);
+    for (int r = 0; r < RB; ++r) epi.template row<NP>(i0 + i + r, acc[r]);
   }
   if constexpr (RB > 1) {
-    if (i < n) xw_fixed<T, NP, 1>(X + i * xs, xs, n - i, K, W, ws, Y + i * ys, ys);
+    if (i < n) xw_fixed<T, NP, 1>(X + i * xs, xs, n - i, K, W, ws, epi, i0 + i);
+  }
+}
+
+// The micro-kernel for NC = NP * packet (NP <= kMaxNP); false if NC has no fast path.
+template <typename T, typename Epi>
+bool xw_fast(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, int64_t NC, const Epi& epi) {
+  constexpr int PS = kPacket<T>;
+  if (PS == 1 || NC % PS != 0) return false;
+  switch (NC / PS) {
+    case 1: xw_fixed<T, 1, block_rows(1)>(X, xs, n, K, W, ws, epi, 0); return true;
+    case 2: xw_fixed<T, 2, block_rows(2)>(X, xs, n, K, W, ws, epi, 0); return true;
+    case 3: xw_fixed<T, 3, block_rows(3)>(X, xs, n, K, W, ws, epi, 0); return true;
+    case 4: xw_fixed<T, 4, block_rows(4)>(X, xs, n, K, W, ws, epi, 0); return true;
+    case 5: xw_fixed<T, 5, block_rows(5)>(X, xs, n, K, W, ws, epi, 0); return true;
+    case 6: xw_fixed<T, 6, block_rows(6)>(X, xs, n, K, W, ws, epi, 0); return true;
+    default: return false;
   }
 }
 
@@ -254,18 +384,7 @@ void xty_fixed(const T* X, int64_t xs, const T* Y, int64_t ys, int64_t n, int64_
 
 template <typename T>
 void xw(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, int64_t NC, T* Y, int64_t ys) {
-  constexpr int PS = kPacket<T>;
-  if (PS > 1 && NC % PS == 0 && NC / PS <= kMaxNP) {
-    switch (NC / PS) {
-      case 1: return xw_fixed<T, 1, block_rows(1)>(X, xs, n, K, W, ws, Y, ys);
-      case 2: return xw_fixed<T, 2, block_rows(2)>(X, xs, n, K, W, ws, Y, ys);
-      case 3: return xw_fixed<T, 3, block_rows(3)>(X, xs, n, K, W, ws, Y, ys);
-      case 4: return xw_fixed<T, 4, block_rows(4)>(X, xs, n, K, W, ws, Y, ys);
-      case 5: return xw_fixed<T, 5, block_rows(5)>(X, xs, n, K, W, ws, Y, ys);
-      case 6: return xw_fixed<T, 6, block_rows(6)>(X, xs, n, K, W, ws, Y, ys);
-      default: break;
-    }
-  }
+  if (xw_fast(X, xs, n, K, W, ws, NC, StoreRow<T>{Y, ys})) return;
   Strided<T>(Y, n, NC, Eigen::OuterStride<>(ys)).noalias() =
       CStrided<T>(X, n, K, Eigen::OuterStride<>(xs)) * CStrided<T>(W, K, NC, Eigen::OuterStride<>(ws));
 }
@@ -330,10 +449,7 @@ template <typename T>
 void phi_chunk(Work<T>& w, Flags& f, const T* x, int bit, const bool* mask, int64_t b, int64_t R, int64_t HD,
                int64_t r0, int64_t r1) {
   const int64_t n = r1 - r0;
-  const T* src = x + (b * R + r0) * HD;
-  f.check(src, n * HD, bit);
-  auto A = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(src, n * HD);
-  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(w.X.data(), n * HD) = A.max(T(0)) + A.min(T(0)).exp();
+  if (!phi_finite(x + (b * R + r0) * HD, w.X.data(), n * HD)) f.bits.fetch_or(1u << bit, std::memory_order_relaxed);
   if (mask)
     for (int64_t i = 0; i < n; ++i)
       if (!valid(mask, b * R + r0 + i)) w.X.row(i).setZero();
@@ -374,7 +490,8 @@ void kv_group(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, int64_t 
   }
 }
 
-// Forward outputs of one query chunk (b, rows [r0, r1)); Wq[h] [D, NA Dv + zpad] (see zpad).
+// Forward outputs of one query chunk (b, rows [r0, r1)); Wq[h] [D, NA Dv + zpad] (see zpad).  Outputs go
+// straight to the tensors, or via the thread's slabs and streaming stores when `stream`.
 template <typename T>
 void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide<T>& s, const Mat<T>* Wq, int64_t b,
                      int64_t r0, int64_t r1, bool stream) {
@@ -383,22 +500,33 @@ void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
   Prefetch pf;
   pf.next(s.q, d.B, b, s.R, HD, r1);
   phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, r0, r1);
+  T* dst[2];
+  for (int a = 0; a < nA; ++a) dst[a] = stream ? w.slab(a) : s.out[a] + (b * s.R + r0) * HDv;
+  T* scale = w.inv.data();
+  for (int64_t i = 0; i < n; ++i) scale[i] = valid(s.mask, b * s.R + r0 + i) ? T(1) : T(0);
+  const bool fused = Dv % kPacket<T> == 0;
   T* R = w.R.data();
   for (int64_t h = 0; h < H; ++h) {
     pf.step(h, H);
-    xw(w.X.data() + h * D, HD, n, D, Wq[h].data(), NC, NC, R, NC);
+    const T* Q = w.X.data() + h * D;
+    if (fused) {
+      NormalizeRow<T> epi{{dst[0] + h * Dv, nA > 1 ? dst[1] + h * Dv : nullptr}, HDv, scale, eps,
+                          static_cast<int>(nA), static_cast<int>(Dv / kPacket<T>)};
+      if (xw_fast(Q, HD, n, D, Wq[h].data(), NC, NC, epi)) continue;
+    }
+    xw(Q, HD, n, D, Wq[h].data(), NC, NC, R, NC);
     for (int64_t i = 0; i < n; ++i) {
       const T* r = R + i * NC;
-      const bool ok = valid(s.mask, b * s.R + r0 + i);
       for (int a = 0; a < nA; ++a) {
-        const T inv = ok ? T(1) / (r[nA * Dv + a] + eps) : T(0);
-        T* y = w.slab(a) + i * HDv + h * Dv;
+        const T inv = scale[i] / (r[nA * Dv + a] + eps);
+        T* y = dst[a] + i * HDv + h * Dv;
         const T* num = r + a * Dv;
         for (int64_t j = 0; j < Dv; ++j) y[j] = num[j] * inv;
       }
     }
   }
-  for (int a = 0; a < nA; ++a) copy_out(s.out[a] + (b * s.R + r0) * HDv, w.slab(a), sizeof(T) * n * HDv, stream);
+  if (stream)
+    for (int a = 0; a < nA; ++a) copy_out(s.out[a] + (b * s.R + r0) * HDv, w.slab(a), sizeof(T) * n * HDv, true);
 }
 
 // Per-head backward operands of a query side (active attentions c = 0 .. n_act-1 only):
@@ -442,6 +570,7 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
       check_chunk(f, s.grad[a], s.bit_grad[a], b, s.R, HDv, c0, c1);
     }
     phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, c0, c1);
+    T* dqd = stream ? w.slab(0) : dq;
     T* dN = w.dN.data();
     T* R = w.R.data();
     for (int64_t h = 0; h < H; ++h) {
@@ -466,12 +595,14 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
         }
       }
       // dphi(q) = dN Wb;  dq = dphi(q) * phi'(q)
-      xw(dN, Kb, n, Kb, op.Wb[h].data(), D, D, R, D);
-      for (int64_t i = 0; i < n; ++i) {
-        const T* x = Q + i * HD;
-        const T* g = R + i * D;
-        T* y = w.slab(0) + i * HD + h * D;
-        for (int64_t k = 0; k < D; ++k) y[k] = g[k] * std::min(x[k], T(1));
+      if (!xw_fast(dN, Kb, n, Kb, op.Wb[h].data(), D, D, DphiRow<T>{dqd + h * D, HD, Q, HD, nullptr})) {
+        xw(dN, Kb, n, Kb, op.Wb[h].data(), D, D, R, D);
+        for (int64_t i = 0; i < n; ++i) {
+          const T* x = Q + i * HD;
+          const T* g = R + i * D;
+          T* y = dqd + i * HD + h * D;
+          for (int64_t k = 0; k < D; ++k) y[k] = g[k] * std::min(x[k], T(1));
+        }
       }
       // dKV_a += phi(q)^T dn_a,  dKsum_a += phi(q)^T dz_a
       for (int c = 0; c < n_act; ++c) {
@@ -483,7 +614,7 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
         for (int64_t k = 0; k < D; ++k) A(h * D + k, act[c] * Dv1 + Dv) += w.ks[k];
       }
     }
-    copy_out(dq, w.slab(0), sizeof(T) * n * HD, stream);
+    if (stream) copy_out(dq, w.slab(0), sizeof(T) * n * HD, true);
   }
 }
 
@@ -504,22 +635,28 @@ void key_bwd_chunk(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, con
   phi_chunk(w, f, s.k, s.bit_k, s.mask, b, s.R, HD, r0, r1);
   check_chunk(f, s.v, s.bit_v, b, s.R, HDv, r0, r1);
   const T* V = s.v + (b * s.R + r0) * HDv;
+  T* dk = stream ? w.slab(0) : s.dk + (b * s.R + r0) * HD;
+  T* dv = stream ? w.slab(1) : s.dv + (b * s.R + r0) * HDv;
   T* R = w.R.data();
   for (int64_t h = 0; h < H; ++h) {
     pf.step(h, H);
     const T* K = w.X.data() + h * D;
-    xw(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, R, D);
     const T* dks = op.dKs[h].data();
-    for (int64_t i = 0; i < n; ++i) {
-      const T* x = K + i * HD;
-      const T* g = R + i * D;
-      T* y = w.slab(0) + i * HD + h * D;
-      for (int64_t k = 0; k < D; ++k) y[k] = (g[k] + dks[k]) * std::min(x[k], T(1));
+    if (!xw_fast(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, DphiRow<T>{dk + h * D, HD, K, HD, dks})) {
+      xw(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, R, D);
+      for (int64_t i = 0; i < n; ++i) {
+        const T* x = K + i * HD;
+        const T* g = R + i * D;
+        T* y = dk + i * HD + h * D;
+        for (int64_t k = 0; k < D; ++k) y[k] = (g[k] + dks[k]) * std::min(x[k], T(1));
+      }
     }
-    xw(K, HD, n, D, op.dKV[h].data(), Dv, Dv, w.slab(1) + h * Dv, HDv);
+    xw(K, HD, n, D, op.dKV[h].data(), Dv, Dv, dv + h * Dv, HDv);
   }
-  copy_out(s.dk + (b * s.R + r0) * HD, w.slab(0), sizeof(T) * n * HD, stream);
-  copy_out(s.dv + (b * s.R + r0) * HDv, w.slab(1), sizeof(T) * n * HDv, stream);
+  if (stream) {
+    copy_out(s.dk + (b * s.R + r0) * HD, w.slab(0), sizeof(T) * n * HD, true);
+    copy_out(s.dv + (b * s.R + r0) * HDv, w.slab(1), sizeof(T) * n * HDv, true);
+  }
 }
 
 // Runs f(work, item) for item in [0, n) on up to num_threads threads (<= 0: OpenMP default), one Work per
