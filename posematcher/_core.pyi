@@ -1,0 +1,41 @@
+"""Type stubs of the compiled extension ``posematcher._core`` (csrc/bindings.cpp).
+
+Arrays are NumPy arrays, C-contiguous, one floating dtype per call (float32 or float64, set by the first tensor
+argument); masks are bool arrays (True = valid) or None.  Bad arguments raise TypeError / ValueError naming the
+argument.  Each op has its own section below.
+"""
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+has_openmp: bool
+
+_F = npt.NDArray[np.floating]
+_M = npt.NDArray[np.bool_] | None
+
+# ---- linear_attention ----
+# csrc/linear_attention.h.  Shapes: q [B, L, H, D], k [B, S, H, D], v [B, S, H, Dv]; IO-Layer image tensors
+# [B, N, H, *], object tensors [B, M, H, *]; kv = the forward's saved [KV | Ksum] per head, [B, H, D, Dv + 1].
+# num_threads <= 0: the OpenMP default.  The GIL is released while the kernels run.
+
+def linear_attention_fwd(q: _F, k: _F, v: _F, q_mask: _M = None, kv_mask: _M = None, eps: float = 1e-6,
+                         num_threads: int = 0) -> tuple[_F, _F]:
+    """-> (out [B, L, H, Dv], kv [B, H, D, Dv + 1])."""
+
+def linear_attention_bwd(q: _F, k: _F, v: _F, q_mask: _M, kv_mask: _M, out: _F, kv: _F, grad_out: _F,
+                         eps: float = 1e-6, num_threads: int = 0) -> tuple[_F, _F, _F]:
+    """-> (dq [B, L, H, D], dk [B, S, H, D], dv [B, S, H, Dv])."""
+
+def io_attention_fwd(q_i: _F, k_i: _F, v_i: _F, q_o: _F, k_o: _F, v_o: _F, mask_i: _M = None, mask_o: _M = None,
+                     eps: float = 1e-6, num_threads: int = 0) -> tuple[_F, _F, _F, _F, _F, _F]:
+    """-> (self_i [B, N, H, Dv], cross_i [B, N, H, Dv], self_o [B, M, H, Dv], cross_o [B, M, H, Dv],
+    kv_i, kv_o [B, H, D, Dv + 1])."""
+
+def io_attention_bwd(q_i: _F, k_i: _F, v_i: _F, q_o: _F, k_o: _F, v_o: _F, mask_i: _M, mask_o: _M, self_i: _F,
+                     cross_i: _F, self_o: _F, cross_o: _F, kv_i: _F, kv_o: _F, g_self_i: _F | None,
+                     g_cross_i: _F | None, g_self_o: _F | None, g_cross_o: _F | None, eps: float = 1e-6,
+                     num_threads: int = 0) -> tuple[_F, _F, _F, _F, _F, _F]:
+    """Output gradients may be None (= zero).  -> (dq_i, dk_i, dv_i, dq_o, dk_o, dv_o)."""
+
+# ---- end linear_attention ----
