@@ -7,12 +7,13 @@ sum_i P[b, i, o]`` is the pruning score.  Masked entries have P = 0.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
-from ._validate import check_backend, check_mask, check_tensor
+from ._validate import check_backend, check_mask, check_tensor, use_core
 
 __all__ = ["Matches", "dual_softmax_dense", "dual_softmax_match", "dual_softmax_match_ref", "matches_from_dense",
            "SCALES"]
@@ -46,9 +47,17 @@ def _check(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale):
         raise ValueError(f"feat_o: expected shape [B, M, C] = [{B}, M, {C}], got {list(feat_o.shape)}")
     if feat_i.dtype != feat_o.dtype:
         raise TypeError(f"feat_o: expected dtype {feat_i.dtype} (as feat_i), got {feat_o.dtype}")
-    if not isinstance(temperature, (int, float)) or not temperature > 0:
-        raise ValueError(f"temperature: expected a float > 0, got {temperature!r}")
-    if not isinstance(threshold, (int, float)) or not 0 <= threshold <= 1:
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)):
+        raise TypeError(f"temperature: expected a finite float > 0, got {type(temperature).__name__}")
+    try:
+        t = float(temperature)
+    except OverflowError:  # an int beyond float range
+        t = math.inf
+    if not (t > 0 and math.isfinite(t)):
+        raise ValueError(f"temperature: expected a finite float > 0, got {temperature!r}")
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)):
+        raise TypeError(f"threshold: expected a float in [0, 1], got {type(threshold).__name__}")
+    if not 0 <= threshold <= 1:
         raise ValueError(f"threshold: expected a float in [0, 1], got {threshold!r}")
     if scale not in SCALES:
         raise ValueError(f"scale: expected one of {SCALES}, got {scale!r}")
@@ -103,10 +112,20 @@ def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
                        scale: str = "sqrt_dim", backend: str = "auto") -> Matches:
     """Mutual-nearest-neighbour dual-softmax matches and the per-point pruning score, without gradients.
 
+    The C++ kernel (csrc/dual_softmax.h) streams the similarity through a tiled GEMM and never materialises the
+    ``N x M`` matrix (extra memory ``O(M * (16 + 64 * threads) + N / threshold)`` values); it uses
+    ``torch.get_num_threads()`` threads and its result does not depend on the thread count.  It raises
+    ``ValueError`` when ``|S|`` could overflow the dtype (float32: ``max|f_i| * max|f_o| * max(1, 1/(C*temperature))
+    > 4e37``, i.e. features of ~1e18; the torch reference returns NaN there).  Differentiable training losses use
+    :func:`dual_softmax_dense`.
+
     Args:
         feat_i: ``[B, N, C]`` image token features.  feat_o: ``[B, M, C]`` object point features.
+        temperature: > 0.  threshold: in [0, 1], a match needs ``P >= threshold`` (and ``P > 0``).
         mask_i: ``[B, N]`` bool, True = valid.  mask_o: ``[B, M]`` bool.
-        backend: ``"auto"`` (streaming C++ kernel, never materialises N x M), ``"core"`` or ``"torch"``.
+        scale: ``"sqrt_dim"`` (``S = <f_i, f_o> / C / temperature``) or ``"cosine"``.
+        backend: ``"auto"`` (streaming C++ kernel for CPU float32/float64 when built, else torch), ``"core"`` or
+            ``"torch"`` (the dense reference, :func:`dual_softmax_match_ref`).
 
     Returns:
         :class:`Matches` ``(batch, idx_i, idx_o, conf, obj_score)``.
@@ -119,4 +138,13 @@ def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
     """
     check_backend(backend)
     _check(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)
+    if use_core(backend, feat_i, feat_o, mask_i, mask_o):
+        from ._core import require_core
+
+        def arr(t):
+            return None if t is None else t.detach().contiguous().numpy()
+
+        out = require_core().dual_softmax_match(arr(feat_i), arr(feat_o), float(temperature), float(threshold),
+                                                arr(mask_i), arr(mask_o), scale, torch.get_num_threads())
+        return Matches(*(torch.from_numpy(x) for x in out))
     return dual_softmax_match_ref(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)

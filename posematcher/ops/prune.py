@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from ._validate import check_backend, check_tensor
+from ._validate import check_backend, check_tensor, use_core
 
 __all__ = ["topk_prune", "topk_prune_ref", "num_kept"]
 
@@ -62,7 +62,9 @@ def topk_prune(score: torch.Tensor, keep: int | float, *tensors: torch.Tensor, b
     """Keeps the top-``keep`` points of ``score [B, M]`` and gathers ``tensors [B, M, ...]`` at them.
 
     Returns ``(idx [B, K] int64 sorted ascending, *gathered [B, K, ...])``.  Gradients of the gathered tensors
-    flow back (scattered) to the inputs; ``score`` gets none.  NaN scores raise ValueError.
+    flow back (scattered) to the inputs; ``score`` gets none.  NaN scores raise ValueError; ``-inf`` marks points
+    to drop first.  The C++ selection (csrc/topk_prune.h, ``backend="auto"``/``"core"`` for a CPU float32/float64
+    ``score``) is O(M) per batch, the reference sorts (O(M log M)); the gather is ``torch.gather`` in both.
 
     Example:
         >>> idx, x = topk_prune(torch.tensor([[0.1, 0.9, 0.5, 0.9]]), 2, torch.arange(4.)[None, :, None])
@@ -70,4 +72,11 @@ def topk_prune(score: torch.Tensor, keep: int | float, *tensors: torch.Tensor, b
         ([[1, 3]], [[1.0, 3.0]])
     """
     check_backend(backend)
+    k = _check(score, keep, tensors)
+    if use_core(backend, score):
+        from ._core import require_core
+
+        idx = torch.from_numpy(require_core().topk_prune(score.detach().contiguous().numpy(), k,
+                                                         torch.get_num_threads()))
+        return (idx, *_gather(idx, tensors))
     return topk_prune_ref(score, keep, *tensors)
