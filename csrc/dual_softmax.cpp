@@ -172,7 +172,8 @@ const T* load_rows(const Ctx<T>& c, const IdxT<T>* rows, int64_t hh, bool contig
 // fo is Eigen's left operand: it is packed once per batch (pack_fo) and every stripe only packs its h x C rows
 // (pack_stripe), then gebp_kernel runs per column block.  This is Eigen's own GEMM (general_matrix_matrix_product
 // does the same packing and kernel calls) without re-packing fo for each stripe, which cost ~20% of the time.
-#if EIGEN_VERSION_AT_LEAST(3, 4, 0)
+// (Eigen < 3.4, or -DPM_DS_NO_PREPACK: the plain Eigen product per block, which re-packs fo for each stripe.)
+#if EIGEN_VERSION_AT_LEAST(3, 4, 0) && !defined(PM_DS_NO_PREPACK)
 #define PM_DS_PREPACKED 1
 template <typename T>
 struct Gemm {

@@ -23,7 +23,9 @@
 // the one GEMM pass; with a smaller threshold a second GEMM pass runs over the rows that are some column's
 // argmax.  Everything is computed in the log domain relative to running maxima, so |S| up to the overflow
 // bound below stays finite (no exp overflows; underflow to 0 only where P < ~1e-38 (float) / 1e-308).
-// Extra memory: O(M * (16 + h * threads) + N * (1/threshold)) values, independent of N * M.
+// Extra memory (values): M * C (fo packed once per batch for the GEMM) + M * (5 * 16 + 64 * threads) (column
+// accumulators of 16 chunks, a 64-row stripe per thread) + N / threshold (candidates): independent of N * M;
+// ~25-30 MB for float32 N = 4800, M = 16384, C = 256 at 1-2 threads (measured peak RSS).
 //
 // Determinism: stripes and chunks depend on N, M and the masks only, never on num_threads, so the results are
 // bit-identical for any thread count; argmax ties go to the lowest index.

@@ -113,7 +113,8 @@ def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
     """Mutual-nearest-neighbour dual-softmax matches and the per-point pruning score, without gradients.
 
     The C++ kernel (csrc/dual_softmax.h) streams the similarity through a tiled GEMM and never materialises the
-    ``N x M`` matrix (extra memory ``O(M * (16 + 64 * threads) + N / threshold)`` values); it uses
+    ``N x M`` matrix (extra memory ``M * C + M * (80 + 64 * threads) + N / threshold`` values, ~25-30 MB for
+    float32 4800 x 16384, C = 256); it uses
     ``torch.get_num_threads()`` threads and its result does not depend on the thread count.  It raises
     ``ValueError`` when ``|S|`` could overflow the dtype (float32: ``max|f_i| * max|f_o| * max(1, 1/(C*temperature))
     > 4e37``, i.e. features of ~1e18; the torch reference returns NaN there).  Differentiable training losses use
