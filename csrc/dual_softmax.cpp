@@ -125,6 +125,7 @@ struct Ctx {
   // pass-1 outputs, indexed by global row
   T* row_m = nullptr;
   T* row_ls = nullptr;
+  T* row_s = nullptr;  // sum of exp(S - row_m)
   I* cand_o = nullptr;
   T* cand_s = nullptr;
   int* cand_n = nullptr;
@@ -324,6 +325,7 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
     const int64_t g = c.rows[r0 + r];
     c.row_m[g] = mr[r];
     c.row_ls[g] = ls[r];
+    c.row_s[g] = sr[r];
   }
 
   // Stage 2: column statistics, rescaled to the new running column max, block by block.
@@ -474,9 +476,9 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
 #else
   AVec<T> packed_fo;
 #endif
-  AVec<T> col_m(Mp), col_ls(Mp), col_lp(Mp), col_ms(Mp), col_lss(Mp);
+  AVec<T> col_m(Mp), col_ls(Mp), col_s(Mp), col_lp(Mp), col_ms(Mp), col_lss(Mp);
   AVec<I> col_idx(Mp);
-  AVec<T> row_m(N), row_ls(N), row_conf(N);
+  AVec<T> row_m(N), row_ls(N), row_s(N), row_conf(N);
   AVec<I> rows(N), row_best(N);
   std::vector<int> cand_n(N);
   AVec<I> cand_o(static_cast<size_t>(N) * kc);
@@ -512,6 +514,7 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
     c.kc = kc;
     c.row_m = row_m.data();
     c.row_ls = row_ls.data();
+    c.row_s = row_s.data();
     c.cand_o = cand_o.data();
     c.cand_s = cand_s.data();
     c.cand_n = cand_n.data();
@@ -586,6 +589,7 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
       }
       col_m[o] = m;
       col_ls[o] = std::log(s);
+      col_s[o] = s;
       col_ms[o] = m;
       col_lss[o] = col_ls[o];
       col_idx[o] = ib;
@@ -593,7 +597,13 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
       obj[o] = s2 / s;
     }
 
-    // Row argmaxes and mutual check.
+    // The confidence of a match, computed as the reference does (softmax_row * softmax_col, linear domain, the
+    // same underflow), so that P == threshold cases (e.g. exact 1/k splits of tied scores) agree with it.
+    auto conf_at = [&](int64_t g, I o, T x) {
+      return (std::exp(x - row_m[g]) / row_s[g]) * (std::exp(x - col_m[o]) / col_s[o]);
+    };
+
+    // Row argmaxes (in the log domain) and mutual check.
     if (one_pass) {
 #pragma omp parallel for num_threads(nt) schedule(static)
       for (int64_t r = 0; r < nv; ++r) {
@@ -602,6 +612,7 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
         const int n = cand_n[g];
         T bu = kNegInf<T>;
         I bo = -1;
+        T bx = 0;
         for (int j = 0; j < n; ++j) {
           const I o = cand_o[g * kc + j];
           const T x = cand_s[g * kc + j];
@@ -609,10 +620,11 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
           if (u > bu || (u == bu && o < bo)) {
             bu = u;
             bo = o;
+            bx = x;
           }
         }
         if (bo >= 0 && col_idx[bo] == static_cast<I>(g)) {
-          const T pc = std::exp(bu);
+          const T pc = conf_at(g, bo, bx);
           if (pc >= thr && pc > 0) {
             row_best[g] = bo;
             row_conf[g] = pc;
@@ -630,48 +642,55 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
       continue;
     }
 
-    // Small threshold: second GEMM pass over the rows that are some eligible column's argmax.
+    // Small threshold: a second GEMM pass for the rows that are some eligible column's argmax (eligible: P at the
+    // column argmax >= threshold, tested with a margin; the exact test is conf_at below).  It recomputes whole
+    // pass-1 stripes (same rows, packing and blocks), so S is bit-identical to pass 1 and consistent with its
+    // row / column statistics; stripes without such a row are skipped.
     std::fill(is_cand.begin(), is_cand.end(), 0);
+    const T lp_lo = p.threshold > 0 ? static_cast<T>(std::log(p.threshold) - kCandSlack) : kNegInf<T>;
     for (int64_t o = 0; o < M; ++o) {
-      if (col_idx[o] < 0) continue;
-      const T pc = std::exp(col_lp[o]);
-      if (pc >= thr && pc > 0) is_cand[col_idx[o]] = 1;
+      if (col_idx[o] >= 0 && col_lp[o] >= lp_lo) is_cand[col_idx[o]] = 1;
     }
-    AVec<I> crows;
-    for (int64_t i = 0; i < N; ++i)
-      if (is_cand[i]) crows.push_back(static_cast<I>(i));
-    const int64_t nc = static_cast<int64_t>(crows.size());
-    const int64_t ns2 = (nc + c.h - 1) / c.h;
+    std::vector<int64_t> stripes;
+    for (int64_t s = 0; s < ns; ++s) {
+      const int64_t r0 = s * c.h, r1 = std::min(nv, r0 + c.h);
+      bool any = false;
+      for (int64_t r = r0; r < r1 && !any; ++r) any = is_cand[rows[r]] != 0;
+      if (any) stripes.push_back(s);
+    }
+    const int64_t ns2 = static_cast<int64_t>(stripes.size());
 #pragma omp parallel for num_threads(nt) schedule(dynamic, 1)
-    for (int64_t s = 0; s < ns2; ++s) {
+    for (int64_t j = 0; j < ns2; ++j) {
       int tid = 0;
 #ifdef _OPENMP
       tid = omp_get_thread_num();
 #endif
       Work<T>& w = work[tid];
-      const int64_t r0 = s * c.h, hh = std::min(c.h, nc - r0);
-      const T* A = load_rows(c, crows.data() + r0, hh, false, w);
+      const int64_t r0 = stripes[j] * c.h, hh = std::min(c.h, nv - r0);
+      const T* A = load_rows(c, c.rows + r0, hh, c.contiguous_rows, w);
       pack_stripe(c, A, hh, w);
       T* S = w.S.data();
-      T bu[kMaxStripe];
+      T bu[kMaxStripe], bx[kMaxStripe];
       I bo[kMaxStripe];
       std::fill(bu, bu + hh, kNegInf<T>);
+      std::fill(bx, bx + hh, T(0));
       std::fill(bo, bo + hh, I(-1));
       for (int64_t o0 = 0; o0 < M; o0 += kGemmCols) {
         const int64_t wb = std::min(kGemmCols, M - o0);
-        gemm_block(c, A, hh, o0, wb, w, false);
-        const T* cms = col_ms.data() + o0;
-        const T* clss = col_lss.data() + o0;
+        gemm_block(c, A, hh, o0, wb, w, true);
+        const T* cms = col_ms.data() + o0;    // masked column: 0
+        const T* clss = col_lss.data() + o0;  // masked column: +inf
         T* u = w.u.data();
         for (int64_t r = 0; r < hh; ++r) {
-          const int64_t g = crows[r0 + r];
+          const int64_t g = rows[r0 + r];
+          if (!is_cand[g]) continue;
           const T rm = row_m[g], rls = row_ls[g];
           const T* row = S + r * Mp + o0;
           T mx = kNegInf<T>;
 #pragma omp simd reduction(max : mx)
           for (int64_t o = 0; o < wb; ++o) {
             const T x = row[o];
-            u[o] = ((x - rm) - rls) + ((x - cms[o]) - clss[o]);  // masked column: -inf
+            u[o] = ((x - rm) - rls) + ((x - cms[o]) - clss[o]);  // log P + const; masked column: -inf
             mx = u[o] > mx ? u[o] : mx;
           }
           if (mx > bu[r]) {
@@ -679,14 +698,15 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
             while (u[o] != mx) ++o;
             bu[r] = mx;
             bo[r] = static_cast<I>(o0 + o);
+            bx[r] = row[o];
           }
         }
       }
       for (int64_t r = 0; r < hh; ++r) {
-        const int64_t g = crows[r0 + r];
+        const int64_t g = rows[r0 + r];
         row_best[g] = -1;
-        if (bo[r] >= 0 && col_idx[bo[r]] == static_cast<I>(g)) {
-          const T pc = std::exp(bu[r]);
+        if (is_cand[g] && bo[r] >= 0 && col_idx[bo[r]] == static_cast<I>(g)) {
+          const T pc = conf_at(g, bo[r], bx[r]);
           if (pc >= thr && pc > 0) {
             row_best[g] = bo[r];
             row_conf[g] = pc;
@@ -694,13 +714,16 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
         }
       }
     }
-    for (int64_t r = 0; r < nc; ++r) {
-      const int64_t g = crows[r];
-      if (row_best[g] < 0) continue;
-      out->batch.push_back(b);
-      out->idx_i.push_back(g);
-      out->idx_o.push_back(row_best[g]);
-      out->conf.push_back(row_conf[g]);
+    for (int64_t j = 0; j < ns2; ++j) {
+      const int64_t r0 = stripes[j] * c.h, r1 = std::min(nv, r0 + c.h);
+      for (int64_t r = r0; r < r1; ++r) {
+        const int64_t g = rows[r];
+        if (row_best[g] < 0) continue;
+        out->batch.push_back(b);
+        out->idx_i.push_back(g);
+        out->idx_o.push_back(row_best[g]);
+        out->conf.push_back(row_conf[g]);
+      }
     }
   }
 }

@@ -262,6 +262,17 @@ class TestDualSoftmaxTies:
         assert _triples(m) == [(0, 0, 1), (0, 1, 0), (0, 4, 2)]
         assert _triples(dual_softmax_match_ref(fi, fo, threshold=0.0)) == _triples(m)
 
+    @pytest.mark.parametrize("threshold", [0.0, 0.2])
+    def test_large_magnitude_conf_consistent(self, threshold):
+        # Found by hypothesis: S ~ 1.8e7 (float32 ulp 2).  The small-threshold path recomputes S and must get the
+        # same bits as the first pass, or the confidence is off by exp(ulps) (it was 54.6 = e^4).
+        fi = torch.zeros(1, 4, 4)
+        fi[0, 1, :2] = torch.tensor([1941.5938, 1737.5])
+        fo = torch.full((1, 1, 4), 1941.75)
+        m = dual_softmax_match(fi, fo, threshold=threshold, backend="core")
+        assert _triples(m) == [(0, 1, 0)] and m.conf.tolist() == [1.0]
+        assert m.obj_score.tolist() == [[1.0]]
+
     def test_all_equal_scores(self):
         fi, fo = torch.zeros(1, 5, 3), torch.ones(1, 7, 3)
         m = dual_softmax_match(fi, fo, threshold=0.0)
