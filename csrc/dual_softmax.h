@@ -20,9 +20,10 @@
 // column statistics (online max / sum of exp, sum of P, argmax of P) are accumulated per chunk of stripes and
 // merged in chunk order.  Row argmaxes: with threshold >= ~1/63 a row's match can only be a column with
 // softmax_row >= threshold, and there are at most 1/threshold of them, so they are kept as candidates during
-// the one GEMM pass; with a smaller threshold a second GEMM pass runs over the rows that are some column's
-// argmax.  Everything is computed in the log domain relative to running maxima, so |S| up to the overflow
-// bound below stays finite (no exp overflows; underflow to 0 only where P < ~1e-38 (float) / 1e-308).
+// the one GEMM pass; with a smaller threshold a second GEMM pass recomputes the stripes that hold some column's
+// argmax (bit-identical S).  Statistics and argmaxes are computed in the log domain relative to running maxima,
+// so |S| up to the overflow bound below stays finite (no exp overflows); conf is softmax_row * softmax_col as the
+// reference computes it (underflows to 0 where the reference's does).
 // Extra memory (values): M * C (fo packed once per batch for the GEMM) + M * (5 * 16 + 64 * threads) (column
 // accumulators of 16 chunks, a 64-row stripe per thread) + N / threshold (candidates): independent of N * M;
 // ~25-30 MB for float32 N = 4800, M = 16384, C = 256 at 1-2 threads (measured peak RSS).
