@@ -12,6 +12,7 @@
 #include <stdexcept>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #ifdef _OPENMP
@@ -31,8 +32,29 @@ namespace {
 // Eigen's caches of blocking sizes are statics: initialise them once, before any thread uses Eigen.
 const bool kEigenInit = (Eigen::initParallel(), true);
 
+// Aligned allocator that leaves new elements uninitialised (every buffer is written before it is read): no serial
+// zero-filling of the ~25 MB of buffers; their pages are first touched by the threads that fill them.
 template <typename T>
-using AVec = std::vector<T, Eigen::aligned_allocator<T>>;
+struct UninitAllocator : Eigen::aligned_allocator<T> {
+  using value_type = T;
+  template <typename U>
+  struct rebind {
+    using other = UninitAllocator<U>;
+  };
+  UninitAllocator() = default;
+  template <typename U>
+  UninitAllocator(const UninitAllocator<U>&) noexcept {}
+  template <typename U>
+  void construct(U* p) noexcept(std::is_nothrow_default_constructible<U>::value) {
+    ::new (static_cast<void*>(p)) U;
+  }
+  template <typename U, typename... Args>
+  void construct(U* p, Args&&... args) {
+    ::new (static_cast<void*>(p)) U(std::forward<Args>(args)...);
+  }
+};
+template <typename T>
+using AVec = std::vector<T, UninitAllocator<T>>;
 template <typename T>
 using RowMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 // Index type of the per-column argmax: as wide as T, so that the SIMD loops mixing both vectorise well.
