@@ -423,11 +423,18 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
 template <typename T>
 void check_range_impl(const T* fi, const T* fo, const DualSoftmaxParams& p) {
   const double limit = static_cast<double>(std::numeric_limits<T>::max()) / 8;
-  auto max_norm = [&](const T* x, int64_t rows) {
+  int nt = 1;
+#ifdef _OPENMP
+  nt = p.num_threads > 0 ? p.num_threads : omp_get_max_threads();
+#endif
+  auto max_norm = [&](const T* x, int64_t rows) {  // in double: no overflow of the squares
     double best = 0;
+#pragma omp parallel for num_threads(nt) schedule(static) reduction(max : best)
     for (int64_t r = 0; r < rows; ++r) {
+      const T* xr = x + r * p.C;
       double n2 = 0;
-      for (int64_t k = 0; k < p.C; ++k) n2 += static_cast<double>(x[r * p.C + k]) * x[r * p.C + k];
+#pragma omp simd reduction(+ : n2)
+      for (int64_t k = 0; k < p.C; ++k) n2 += static_cast<double>(xr[k]) * static_cast<double>(xr[k]);
       best = std::max(best, n2);
     }
     return std::sqrt(best);
