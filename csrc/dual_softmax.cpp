@@ -219,7 +219,7 @@ void pack_fo(const T* fo, int64_t M, int64_t C, T* packed, int nt) {
 #ifdef PM_DS_PREPACKED
   if (C == 0) return;
   const int64_t nb = (M + kGemmCols - 1) / kGemmCols;
-#pragma omp parallel for num_threads(nt) schedule(static)
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 1)
   for (int64_t j = 0; j < nb; ++j) {
     Gemm<T> g;
     const int64_t o0 = j * kGemmCols, wb = std::min(kGemmCols, M - o0);
@@ -423,13 +423,8 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
 template <typename T>
 void check_range_impl(const T* fi, const T* fo, const DualSoftmaxParams& p) {
   const double limit = static_cast<double>(std::numeric_limits<T>::max()) / 8;
-  int nt = 1;
-#ifdef _OPENMP
-  nt = p.num_threads > 0 ? p.num_threads : omp_get_max_threads();
-#endif
-  auto max_norm = [&](const T* x, int64_t rows) {  // in double: no overflow of the squares
+  auto max_norm = [&](const T* x, int64_t rows) {  // in double: no overflow of the squares; O((N + M) C), serial
     double best = 0;
-#pragma omp parallel for num_threads(nt) schedule(static) reduction(max : best)
     for (int64_t r = 0; r < rows; ++r) {
       const T* xr = x + r * p.C;
       double n2 = 0;
@@ -548,8 +543,9 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
     c.cand_s = cand_s.data();
     c.cand_n = cand_n.data();
     std::fill(cand_n.begin(), cand_n.end(), 0);
+    // Dynamic schedules below: on a loaded machine a descheduled thread then costs its check-in, not its share.
     if (c.cosine) {
-#pragma omp parallel for num_threads(nt) schedule(static)
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 256)
       for (int64_t o = 0; o < M; ++o) {
         double n2 = 0;
         for (int64_t k = 0; k < C; ++k) n2 += static_cast<double>(c.fo[o * C + k]) * c.fo[o * C + k];
@@ -589,7 +585,7 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
     }
 
     // Merge the chunks in order (earlier chunk = lower rows wins ties), per column.
-#pragma omp parallel for num_threads(nt) schedule(static)
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 1024)
     for (int64_t o = 0; o < M; ++o) {
       T m = kNegInf<T>;
       for (int64_t q = 0; q < Q; ++q) m = std::max(m, accT[q * 4 * Mp + o]);
@@ -633,8 +629,7 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
     };
 
     // Row argmaxes (in the log domain) and mutual check.
-    if (one_pass) {
-#pragma omp parallel for num_threads(nt) schedule(static)
+    if (one_pass) {  // at most kc candidates a row: serial
       for (int64_t r = 0; r < nv; ++r) {
         const int64_t g = rows[r];
         row_best[g] = -1;

@@ -23,10 +23,13 @@ void topk_prune(const T* score, int64_t B, int64_t M, int64_t k, int64_t* idx, i
 #ifdef _OPENMP
   nt = num_threads > 0 ? num_threads : omp_get_max_threads();
 #endif
-  nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nt, B)));
+  // At least ~64k scores a thread (a 64k selection takes ~1 ms; below that threads cost more than they save).
+  const int64_t grain = int64_t(1) << 16;
+  nt = static_cast<int>(
+      std::max<int64_t>(1, std::min<int64_t>({static_cast<int64_t>(nt), B, (B * M + grain - 1) / grain})));
   std::vector<T> buf(static_cast<size_t>(nt) * M);  // allocated here: nothing throws inside the parallel region
 
-#pragma omp parallel for num_threads(nt) schedule(static)
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 1)
   for (int64_t b = 0; b < B; ++b) {
     int tid = 0;
 #ifdef _OPENMP

@@ -6,7 +6,8 @@
 // Algorithm: O(M) per batch: std::nth_element on a copy of the scores finds the k-th largest value t; one scan in
 //          index order then keeps every score > t and the first (k - #{score > t}) scores == t, which yields the
 //          indices already sorted (no O(k log k) sort).  -0.0 and +0.0 compare equal (a tie, as in torch.sort).
-// Parallel over the batch (OpenMP, num_threads <= 0: the default); the result does not depend on the threads.
+// Parallel over the batch (OpenMP, num_threads <= 0: the default; at least 2^16 scores a thread); the result does
+// not depend on the threads.
 // The gather of the kept rows (and its backward) is done by the caller (torch.gather in posematcher.ops.prune).
 #pragma once
 

@@ -174,8 +174,8 @@ class TestTopkPruneGradcheck:
 @requires_core
 class TestTopkPruneThreads:
     def test_thread_count_invariance(self):
-        score = torch.randint(0, 20, (9, 3000)).double().numpy()
-        outs = [_core.core.topk_prune(score, 1234, nt) for nt in (1, 2, 4)]
+        score = torch.randint(0, 20, (9, 40000)).double().numpy()  # > 2^16 scores a thread: really parallel
+        outs = [_core.core.topk_prune(score, 12345, nt) for nt in (1, 2, 4)]
         for o in outs[1:]:
             np.testing.assert_array_equal(outs[0], o)
 
