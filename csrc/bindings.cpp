@@ -57,7 +57,8 @@ inline long long int_scalar(const py::handle& obj, const char* name, const char*
 inline int threads_arg(const py::handle& obj) {
   const long long n = int_scalar(obj, "num_threads", "an int >= 0 (0: the OpenMP default)");
   if (n < 0 || n > 4096) {
-    throw py::value_error("num_threads: expected an int in [0, 4096] (0: the OpenMP default), got " + std::to_string(n));
+    throw py::value_error("num_threads: expected an int in [0, 4096] (0: the OpenMP default), got " +
+                          std::to_string(n));
   }
   return static_cast<int>(n);
 }
