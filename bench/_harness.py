@@ -3,8 +3,9 @@
 A bench module defines ``cases(quick: bool) -> list[Case]``.  Each case is run at each thread count in two fresh
 subprocesses: first the reference (timed, its output saved), then the kernel, whose output is compared with the
 reference's *before* it is timed (a mismatch above ``tol`` fails the case).  Peak memory is the RSS high-water mark
-of the subprocess during the first call, above the RSS just before it (Linux ``/proc/self/clear_refs``).
-Timings: one warm-up call (the measured one), then the median of ``repeats`` (>= 5) calls.
+of the subprocess during the first (cold) call, above the RSS just before it (Linux ``/proc/self/clear_refs``); the kernel's
+first call is also the one compared with the reference.  Timings: that warm-up call, then the median of ``repeats``
+(>= 5) calls.
 """
 from __future__ import annotations
 
@@ -70,7 +71,8 @@ def _rss_kb(field_name: str) -> int:
     return 0
 
 
-def _measure(fn: Callable[[], Any], repeats: int) -> tuple[Any, float, float]:
+def _peak_call(fn: Callable[[], Any]) -> tuple[Any, float]:
+    """Calls ``fn`` once; returns its output and the RSS high-water mark above the RSS before the call (MB)."""
     gc.collect()
     base = _rss_kb("VmRSS")
     try:
@@ -78,17 +80,17 @@ def _measure(fn: Callable[[], Any], repeats: int) -> tuple[Any, float, float]:
             f.write("5")
     except OSError:
         pass
-    t0 = time.perf_counter()
     out = fn()
-    first_ms = (time.perf_counter() - t0) * 1e3
-    peak_mb = max(0, _rss_kb("VmHWM") - base) / 1024.0
+    return out, max(0, _rss_kb("VmHWM") - base) / 1024.0
+
+
+def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
     times = []
     for _ in range(max(5, repeats)):
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
-    del first_ms
-    return out, statistics.median(times), peak_mb
+    return statistics.median(times)
 
 
 def _find_case(module: str, name: str, quick: bool) -> Case:
@@ -109,20 +111,20 @@ def worker(args: argparse.Namespace) -> None:
     kernel_fn, reference_fn = case.make()
     rec: dict[str, Any] = {}
     if args.mode == "reference":
-        out, ms, peak = _measure(reference_fn, case.repeats)
+        out, peak = _peak_call(reference_fn)  # also the warm-up call
         torch.save(out, args.ref_out)
-        rec.update(reference_ms=ms, reference_peak_mb=peak)
+        del out
+        rec.update(reference_ms=_median_ms(reference_fn, case.repeats), reference_peak_mb=peak)
     else:
         ref = torch.load(args.ref_out, weights_only=False)
-        first = kernel_fn()
+        first, peak = _peak_call(kernel_fn)  # the peak of a cold first call, also the warm-up call
         err = (case.compare or max_abs_diff)(first, ref)
         rec["max_abs_err"] = err
+        del first, ref
         if not err <= case.tol:
             rec["error"] = f"kernel output differs from the reference: max_abs_err {err:.3g} > tol {case.tol:.3g}"
-        else:
-            del first, ref
-            _, ms, peak = _measure(kernel_fn, case.repeats)
-            rec.update(kernel_ms=ms, kernel_peak_mb=peak)
+        else:  # timed only once its output matched the reference
+            rec.update(kernel_ms=_median_ms(kernel_fn, case.repeats), kernel_peak_mb=peak)
     with open(args.result, "w") as f:
         json.dump(rec, f)
 
