@@ -50,10 +50,15 @@ asan-build: venv
 	$(call cmake_build,build/asan,-DPOSEMATCHER_SANITIZE=ON)
 
 # Runs the kernel tests against the sanitizer build (LD_PRELOAD: ASan must be the first DSO loaded).
+# ASAN_OPTIONS=detect_leaks=0: CPython and torch keep allocations alive until exit (interned objects, caches),
+# which LeakSanitizer would report as leaks of the interpreter (~11 MB from `import torch` alone), not of the
+# kernels; that is the only suppression.  UBSAN_OPTIONS halt_on_error=1 (with -fno-sanitize-recover in the
+# build): any UB report fails the run.  The first command checks that the sanitizer module is the one loaded.
 asan-test: asan-build
-	LD_PRELOAD=$$(g++ -print-file-name=libasan.so):$$(g++ -print-file-name=libubsan.so) \
-	ASAN_OPTIONS=detect_leaks=0:alloc_dealloc_mismatch=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
-	POSEMATCHER_CORE=$$(ls build/asan/_core*.so) POSEMATCHER_REQUIRE_CORE=1 \
+	export LD_PRELOAD=$$(g++ -print-file-name=libasan.so):$$(g++ -print-file-name=libubsan.so) \
+	  ASAN_OPTIONS=detect_leaks=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	  POSEMATCHER_CORE=$$(ls build/asan/_core*.so) POSEMATCHER_REQUIRE_CORE=1; \
+	$(PY) -c "import posematcher.ops._core as c; f = c.core.__file__; print('core:', f); assert '/build/asan/' in f, f" && \
 	$(PY) -m pytest -q -p no:xdist tests/ops -x
 
 clean:

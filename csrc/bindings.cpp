@@ -8,6 +8,11 @@
 namespace py = pybind11;
 
 // ==== section: linear_attention / io_attention (csrc/linear_attention.h) ====
+#include <algorithm>
+#include <cstdlib>
+#include <new>
+#include <vector>
+
 #include "linear_attention.h"
 
 namespace pm_la {
@@ -111,9 +116,17 @@ const T* ptr(const OptArray& a) {
   return a.present ? static_cast<const T*>(a.a.data()) : nullptr;
 }
 
+// A new C-contiguous output array, 64-byte aligned (the kernels then write large outputs with streaming
+// stores, which need aligned rows; NumPy's own allocations are only 16-byte aligned).
 template <typename T>
 py::array_t<T> empty(std::initializer_list<py::ssize_t> shape) {
-  return py::array_t<T>(std::vector<py::ssize_t>(shape));
+  std::size_t n = 1;
+  for (py::ssize_t s : shape) n *= static_cast<std::size_t>(s);
+  const std::size_t bytes = std::max<std::size_t>(64, (n * sizeof(T) + 63) / 64 * 64);
+  void* p = std::aligned_alloc(64, bytes);
+  if (!p) throw std::bad_alloc();
+  py::capsule owner(p, [](void* q) { std::free(q); });
+  return py::array_t<T>(std::vector<py::ssize_t>(shape), static_cast<T*>(p), owner);
 }
 
 // q, k, v of one linear attention.  Returns (B, L, S, H, D, Dv).

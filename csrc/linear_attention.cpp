@@ -39,6 +39,10 @@
 #define PM_X86 1
 #endif
 
+// Eigen's packet types are SIMD vector types (__m512, ...); GCC warns that their attributes are dropped when
+// they are template arguments (is_same_v, unpacket_traits), which is harmless here.
+#pragma GCC diagnostic ignored "-Wignored-attributes"
+
 namespace pm {
 namespace {
 
@@ -70,33 +74,14 @@ struct Flags {
   }
 };
 
-// Copies a chunk's finished outputs from the thread-local buffer to the output tensor.  `stream` uses
-// non-temporal stores (no read-for-ownership of the destination lines, no cache pollution): chosen for
-// outputs larger than kStreamBytes, which will not be in cache when they are next read anyway.
+// Outputs larger than kStreamBytes are written with non-temporal stores (no read-for-ownership of the
+// destination lines, no eviction of the inputs from cache): they will not be in cache when next read anyway.
+// Only the SIMD epilogues stream, and only into 64-byte aligned tensors (the bindings allocate them so); rows of
+// D or Dv elements are then whole cache lines (D, Dv multiples of the packet).
 constexpr int64_t kStreamBytes = int64_t(4) << 20;
 
-inline void copy_out(void* dst, const void* src, size_t bytes, bool stream) {
-  char* d = static_cast<char*>(dst);
-  const char* s = static_cast<const char*>(src);
-#if defined(PM_X86) && (defined(__AVX512F__) || defined(__AVX__) || defined(__SSE2__))
-  if (stream) {
-    const size_t head = std::min(bytes, (64 - (reinterpret_cast<std::uintptr_t>(d) & 63)) & 63);
-    std::memcpy(d, s, head);
-    d += head, s += head, bytes -= head;
-#if defined(__AVX512F__)
-    for (; bytes >= 64; d += 64, s += 64, bytes -= 64)
-      _mm512_stream_si512(reinterpret_cast<__m512i*>(d), _mm512_loadu_si512(s));
-#elif defined(__AVX__)
-    for (; bytes >= 32; d += 32, s += 32, bytes -= 32)
-      _mm256_stream_si256(reinterpret_cast<__m256i*>(d), _mm256_loadu_si256(reinterpret_cast<const __m256i*>(s)));
-#else
-    for (; bytes >= 16; d += 16, s += 16, bytes -= 16)
-      _mm_stream_si128(reinterpret_cast<__m128i*>(d), _mm_loadu_si128(reinterpret_cast<const __m128i*>(s)));
-#endif
-  }
-#endif
-  (void)stream;
-  std::memcpy(d, s, bytes);
+inline bool streamable(const void* p, int64_t bytes) {
+  return p && bytes >= kStreamBytes && reinterpret_cast<std::uintptr_t>(p) % 64 == 0;
 }
 
 // Orders this thread's non-temporal stores before whatever follows (the end of the parallel region).
@@ -105,28 +90,6 @@ inline void store_fence() {
   _mm_sfence();
 #endif
 }
-
-// Software prefetch (into L2) of the chunk that follows the current one in memory, a slice per head, so
-// its loads overlap the current chunk's arithmetic.
-struct Prefetch {
-  const char* p[6];
-  size_t n[6];
-  int k = 0;
-  // Next kChunk rows after row r1 of batch b of y [B, R, H*C] (nothing past the end).
-  template <typename T>
-  void next(const T* y, int64_t B, int64_t b, int64_t R, int64_t HC, int64_t r1) {
-    if (!y) return;
-    const int64_t start = (b * R + r1) * HC, end = std::min(B * R * HC, start + kChunk * HC);
-    if (end <= start) return;
-    p[k] = reinterpret_cast<const char*>(y + start);
-    n[k++] = static_cast<size_t>(end - start) * sizeof(T);
-  }
-  void step(int64_t i, int64_t parts) const {
-    for (int j = 0; j < k; ++j)
-      for (size_t off = n[j] * i / parts & ~size_t(63), e = n[j] * (i + 1) / parts; off < e; off += 64)
-        __builtin_prefetch(p[j] + off, 0, 2);
-  }
-};
 
 // One set of keys/values: k [B, R, H, D], v [B, R, H, Dv], mask [B, R] (nullable).
 template <typename T>
@@ -182,19 +145,47 @@ constexpr int kMaxNP = 6;  // widest fast-path NC, in packets
 
 constexpr int block_rows(int np) { return std::max(1, std::min(8, (kRegs - np - 2) / np)); }
 
-// x - x is 0 for finite x and NaN for NaN/Inf, so a running sum of it is 0 iff all are finite.
+// Packet store, non-temporal if `stream` (p then packet-aligned).
+template <typename T, typename P>
+inline void store(T* p, const P& x, bool stream) {
+#if defined(PM_X86)
+  if (stream) {
+#if defined(__AVX512F__)
+    if constexpr (std::is_same_v<P, __m512>) return _mm512_stream_ps(p, x);
+    if constexpr (std::is_same_v<P, __m512d>) return _mm512_stream_pd(p, x);
+#endif
+#if defined(__AVX__)
+    if constexpr (std::is_same_v<P, __m256>) return _mm256_stream_ps(p, x);
+    if constexpr (std::is_same_v<P, __m256d>) return _mm256_stream_pd(p, x);
+#endif
+#if defined(__SSE2__)
+    if constexpr (std::is_same_v<P, __m128>) return _mm_stream_ps(p, x);
+    if constexpr (std::is_same_v<P, __m128d>) return _mm_stream_pd(p, x);
+#endif
+  }
+#endif
+  (void)stream;
+  Eigen::internal::pstoreu(p, x);
+}
+
+// x - x is 0 for finite x and NaN for NaN/Inf, so a running sum of it is 0 iff all are finite (four
+// independent sums: one would be bound by the latency of the add).
 template <typename T>
 bool all_finite(const T* p, int64_t n) {
   using namespace Eigen::internal;
   using P = Packet<T>;
   constexpr int PS = kPacket<T>;
-  P acc = pset1<P>(T(0));
+  P a0 = pset1<P>(T(0)), a1 = a0, a2 = a0, a3 = a0;
   int64_t i = 0;
-  for (; i + PS <= n; i += PS) {
-    const P x = ploadu<P>(p + i);
-    acc = padd(acc, psub(x, x));
+  for (; i + 4 * PS <= n; i += 4 * PS) {
+    const P x0 = ploadu<P>(p + i), x1 = ploadu<P>(p + i + PS), x2 = ploadu<P>(p + i + 2 * PS),
+            x3 = ploadu<P>(p + i + 3 * PS);
+    a0 = padd(a0, psub(x0, x0));
+    a1 = padd(a1, psub(x1, x1));
+    a2 = padd(a2, psub(x2, x2));
+    a3 = padd(a3, psub(x3, x3));
   }
-  T s = predux(acc);
+  T s = predux(padd(padd(a0, a1), padd(a2, a3)));
   for (; i < n; ++i) s += p[i] - p[i];
   return s == T(0);
 }
@@ -267,9 +258,10 @@ template <typename T>
 struct StoreRow {  // Y[i] = row
   T* Y;
   int64_t ys;
+  bool stream;
   template <int NP>
   void row(int64_t i, const Packet<T>* acc) const {
-    for (int p = 0; p < NP; ++p) Eigen::internal::pstoreu(Y + i * ys + p * kPacket<T>, acc[p]);
+    for (int p = 0; p < NP; ++p) store(Y + i * ys + p * kPacket<T>, acc[p], stream);
   }
 };
 
@@ -280,6 +272,7 @@ struct NormalizeRow {  // row = [num_0 | num_1 | z_0 z_1 0..]: out_a[i] = num_a 
   const T* scale;  // 1 valid / 0 masked, per row
   T eps;
   int n_attn, npa;  // attentions, packets per attention
+  bool stream;
   template <int NP>
   void row(int64_t i, const Packet<T>* acc) const {
     using namespace Eigen::internal;
@@ -288,7 +281,7 @@ struct NormalizeRow {  // row = [num_0 | num_1 | z_0 z_1 0..]: out_a[i] = num_a 
     pstoreu(z, padd(acc[NP - 1], pset1<P>(eps)));
     for (int a = 0; a < n_attn; ++a) {
       const P inv = pset1<P>(scale[i] / z[a]);
-      for (int p = 0; p < npa; ++p) pstoreu(out[a] + i * os + p * kPacket<T>, pmul(acc[a * npa + p], inv));
+      for (int p = 0; p < npa; ++p) store(out[a] + i * os + p * kPacket<T>, pmul(acc[a * npa + p], inv), stream);
     }
   }
 };
@@ -300,6 +293,7 @@ struct DphiRow {  // out[i] = (row + add) * min(X[i], 1)   (the chain rule throu
   const T* X;
   int64_t xs;
   const T* add;
+  bool stream;
   template <int NP>
   void row(int64_t i, const Packet<T>* acc) const {
     using namespace Eigen::internal;
@@ -308,7 +302,7 @@ struct DphiRow {  // out[i] = (row + add) * min(X[i], 1)   (the chain rule throu
     const P one = pset1<P>(T(1));
     for (int p = 0; p < NP; ++p) {
       const P g = add ? padd(acc[p], ploadu<P>(add + p * PS)) : acc[p];
-      pstoreu(out + i * os + p * PS, pmul(g, pmin(ploadu<P>(X + i * xs + p * PS), one)));
+      store(out + i * os + p * PS, pmul(g, pmin(ploadu<P>(X + i * xs + p * PS), one)), stream);
     }
   }
 };
@@ -384,7 +378,7 @@ void xty_fixed(const T* X, int64_t xs, const T* Y, int64_t ys, int64_t n, int64_
 
 template <typename T>
 void xw(const T* X, int64_t xs, int64_t n, int64_t K, const T* W, int64_t ws, int64_t NC, T* Y, int64_t ys) {
-  if (xw_fast(X, xs, n, K, W, ws, NC, StoreRow<T>{Y, ys})) return;
+  if (xw_fast(X, xs, n, K, W, ws, NC, StoreRow<T>{Y, ys, false})) return;
   Strided<T>(Y, n, NC, Eigen::OuterStride<>(ys)).noalias() =
       CStrided<T>(X, n, K, Eigen::OuterStride<>(xs)) * CStrided<T>(W, K, NC, Eigen::OuterStride<>(ws));
 }
@@ -410,11 +404,49 @@ void xty(const T* X, int64_t xs, const T* Y, int64_t ys, int64_t n, int64_t D, i
 // s[:D] += sum_i c_i X[i, :D] (c = nullptr: c_i = 1).
 template <typename T>
 void weighted_rowsum(const T* X, int64_t xs, int64_t n, int64_t D, const T* c, int64_t cs, T* s) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>;
+  if (PS > 1 && D % PS == 0) {
+    for (int64_t i = 0; i < n; ++i) {
+      const T* x = X + i * xs;
+      const P ci = pset1<P>(c ? c[i * cs] : T(1));
+      for (int64_t d = 0; d < D; d += PS) pstoreu(s + d, pmadd(ci, ploadu<P>(x + d), ploadu<P>(s + d)));
+    }
+    return;
+  }
   for (int64_t i = 0; i < n; ++i) {
     const T* x = X + i * xs;
     const T ci = c ? c[i * cs] : T(1);
     for (int64_t d = 0; d < D; ++d) s[d] += ci * x[d];
   }
+}
+
+// dn[:Dv] = g * inv, returns -(g . y) * inv (one attention's part of a dN row).
+template <typename T>
+T dn_row(const T* g, const T* y, int64_t Dv, T inv, T* dn) {
+  using namespace Eigen::internal;
+  using P = Packet<T>;
+  constexpr int PS = kPacket<T>;
+  T dot = 0;
+  int64_t j = 0;
+  if constexpr (PS > 1) {
+    if (Dv % PS == 0) {
+      P acc = pset1<P>(T(0));
+      const P s = pset1<P>(inv);
+      for (; j < Dv; j += PS) {
+        const P gj = ploadu<P>(g + j);
+        acc = pmadd(gj, ploadu<P>(y + j), acc);
+        pstoreu(dn + j, pmul(gj, s));
+      }
+      dot = predux(acc);
+    }
+  }
+  for (; j < Dv; ++j) {
+    dot += g[j] * y[j];
+    dn[j] = g[j] * inv;
+  }
+  return -dot * inv;
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -434,14 +466,9 @@ struct Work {
   Mat<T> dN;      // [kChunk, 2 (Dv + 1)]: [dn_0 | dn_1 | dz_0 dz_1]
   Mat<T> part;    // [D, Dv]
   std::vector<T> ks, inv;
-  std::vector<T> Y;  // a chunk's row outputs, two [kChunk, H * max(D, Dv)] slabs
-  int64_t Ystride;
   explicit Work(const Dims& d)
       : X(kChunk, d.H * d.D), R(kChunk, std::max(2 * d.Dv + zpad<T>(2), d.D)), dN(kChunk, 2 * (d.Dv + 1)),
-        part(d.D, d.Dv), ks(d.D), inv(kChunk),
-        Y(static_cast<size_t>(2 * kChunk * d.H * std::max(d.D, d.Dv))),
-        Ystride(kChunk * d.H * std::max(d.D, d.Dv)) {}
-  T* slab(int i) { return Y.data() + i * Ystride; }
+        part(d.D, d.Dv), ks(d.D), inv(kChunk) {}
 };
 
 // Chunk [r0, r1) of batch b of x [B, R, H, D] -> w.X[:n] = phi(x) (masked rows zero); checks x for NaN/Inf.
@@ -471,14 +498,10 @@ void kv_group(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, int64_t 
   A.setZero();
   for (int64_t c0 = r0; c0 < r1; c0 += kChunk) {
     const int64_t c1 = std::min(r1, c0 + kChunk), n = c1 - c0;
-    Prefetch pf;
-    pf.next(s.k, d.B, b, s.R, HD, c1);
-    pf.next(s.v, d.B, b, s.R, HDv, c1);
     phi_chunk(w, f, s.k, s.bit_k, s.mask, b, s.R, HD, c0, c1);
     check_chunk(f, s.v, s.bit_v, b, s.R, HDv, c0, c1);
     const T* V = s.v + (b * s.R + c0) * HDv;
     for (int64_t h = 0; h < H; ++h) {
-      pf.step(h, H);
       const T* K = w.X.data() + h * D;
       w.part.setZero();
       xty(K, HD, V + h * Dv, HDv, n, D, Dv, w.part.data());
@@ -491,27 +514,24 @@ void kv_group(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, int64_t 
 }
 
 // Forward outputs of one query chunk (b, rows [r0, r1)); Wq[h] [D, NA Dv + zpad] (see zpad).  Outputs go
-// straight to the tensors, or via the thread's slabs and streaming stores when `stream`.
+// straight to the tensors (`stream`: non-temporal stores).
 template <typename T>
 void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide<T>& s, const Mat<T>* Wq, int64_t b,
                      int64_t r0, int64_t r1, bool stream) {
   const int64_t D = d.D, Dv = d.Dv, H = d.H, HD = H * D, HDv = H * Dv, n = r1 - r0, nA = s.n_attn;
   const int64_t NC = nA * Dv + zpad<T>(s.n_attn);
-  Prefetch pf;
-  pf.next(s.q, d.B, b, s.R, HD, r1);
   phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, r0, r1);
   T* dst[2];
-  for (int a = 0; a < nA; ++a) dst[a] = stream ? w.slab(a) : s.out[a] + (b * s.R + r0) * HDv;
+  for (int a = 0; a < nA; ++a) dst[a] = s.out[a] + (b * s.R + r0) * HDv;
   T* scale = w.inv.data();
   for (int64_t i = 0; i < n; ++i) scale[i] = valid(s.mask, b * s.R + r0 + i) ? T(1) : T(0);
   const bool fused = Dv % kPacket<T> == 0;
   T* R = w.R.data();
   for (int64_t h = 0; h < H; ++h) {
-    pf.step(h, H);
     const T* Q = w.X.data() + h * D;
     if (fused) {
       NormalizeRow<T> epi{{dst[0] + h * Dv, nA > 1 ? dst[1] + h * Dv : nullptr}, HDv, scale, eps,
-                          static_cast<int>(nA), static_cast<int>(Dv / kPacket<T>)};
+                          static_cast<int>(nA), static_cast<int>(Dv / kPacket<T>), stream};
       if (xw_fast(Q, HD, n, D, Wq[h].data(), NC, NC, epi)) continue;
     }
     xw(Q, HD, n, D, Wq[h].data(), NC, NC, R, NC);
@@ -525,8 +545,6 @@ void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
       }
     }
   }
-  if (stream)
-    for (int a = 0; a < nA; ++a) copy_out(s.out[a] + (b * s.R + r0) * HDv, w.slab(a), sizeof(T) * n * HDv, true);
 }
 
 // Per-head backward operands of a query side (active attentions c = 0 .. n_act-1 only):
@@ -559,22 +577,15 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
       std::memset(dq, 0, sizeof(T) * n * HD);
       continue;
     }
-    Prefetch pf;
-    pf.next(s.q, d.B, b, s.R, HD, c1);
-    for (int c = 0; c < n_act; ++c) {
-      pf.next(s.out_in[act[c]], d.B, b, s.R, HDv, c1);
-      pf.next(s.grad[act[c]], d.B, b, s.R, HDv, c1);
-    }
     for (int a = 0; a < nA; ++a) {
       check_chunk(f, s.out_in[a], s.bit_out[a], b, s.R, HDv, c0, c1);
       check_chunk(f, s.grad[a], s.bit_grad[a], b, s.R, HDv, c0, c1);
     }
     phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, c0, c1);
-    T* dqd = stream ? w.slab(0) : dq;
+    T* dqd = dq;
     T* dN = w.dN.data();
     T* R = w.R.data();
     for (int64_t h = 0; h < H; ++h) {
-      pf.step(h, H);
       const T* Q = w.X.data() + h * D;
       // z_a = phi(q) . Ksum_a  ->  R[:, a]
       xw(Q, HD, n, D, op.Wq[h].data() + nA * Dv, NCq, ZP, R, ZP);
@@ -584,18 +595,11 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
         T* dn = dN + i * Kb;
         for (int c = 0; c < n_act; ++c) {
           const T inv = ok ? T(1) / (R[i * ZP + act[c]] + eps) : T(0);
-          const T* g = s.grad[act[c]] + o;
-          const T* y = s.out_in[act[c]] + o;
-          T dot = 0;
-          for (int64_t j = 0; j < Dv; ++j) {
-            dot += g[j] * y[j];
-            dn[c * Dv + j] = g[j] * inv;
-          }
-          dn[n_act * Dv + c] = -dot * inv;
+          dn[n_act * Dv + c] = dn_row(s.grad[act[c]] + o, s.out_in[act[c]] + o, Dv, inv, dn + c * Dv);
         }
       }
       // dphi(q) = dN Wb;  dq = dphi(q) * phi'(q)
-      if (!xw_fast(dN, Kb, n, Kb, op.Wb[h].data(), D, D, DphiRow<T>{dqd + h * D, HD, Q, HD, nullptr})) {
+      if (!xw_fast(dN, Kb, n, Kb, op.Wb[h].data(), D, D, DphiRow<T>{dqd + h * D, HD, Q, HD, nullptr, stream})) {
         xw(dN, Kb, n, Kb, op.Wb[h].data(), D, D, R, D);
         for (int64_t i = 0; i < n; ++i) {
           const T* x = Q + i * HD;
@@ -614,7 +618,6 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
         for (int64_t k = 0; k < D; ++k) A(h * D + k, act[c] * Dv1 + Dv) += w.ks[k];
       }
     }
-    if (stream) copy_out(dq, w.slab(0), sizeof(T) * n * HD, true);
   }
 }
 
@@ -629,20 +632,16 @@ template <typename T>
 void key_bwd_chunk(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, const KeyOperands<T>& op, int64_t b,
                    int64_t r0, int64_t r1, bool stream) {
   const int64_t D = d.D, Dv = d.Dv, H = d.H, HD = H * D, HDv = H * Dv, n = r1 - r0;
-  Prefetch pf;
-  pf.next(s.k, d.B, b, s.R, HD, r1);
-  pf.next(s.v, d.B, b, s.R, HDv, r1);
   phi_chunk(w, f, s.k, s.bit_k, s.mask, b, s.R, HD, r0, r1);
   check_chunk(f, s.v, s.bit_v, b, s.R, HDv, r0, r1);
   const T* V = s.v + (b * s.R + r0) * HDv;
-  T* dk = stream ? w.slab(0) : s.dk + (b * s.R + r0) * HD;
-  T* dv = stream ? w.slab(1) : s.dv + (b * s.R + r0) * HDv;
+  T* dk = s.dk + (b * s.R + r0) * HD;
+  T* dv = s.dv + (b * s.R + r0) * HDv;
   T* R = w.R.data();
   for (int64_t h = 0; h < H; ++h) {
-    pf.step(h, H);
     const T* K = w.X.data() + h * D;
     const T* dks = op.dKs[h].data();
-    if (!xw_fast(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, DphiRow<T>{dk + h * D, HD, K, HD, dks})) {
+    if (!xw_fast(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, DphiRow<T>{dk + h * D, HD, K, HD, dks, stream})) {
       xw(V + h * Dv, HDv, n, Dv, op.dKVT[h].data(), D, D, R, D);
       for (int64_t i = 0; i < n; ++i) {
         const T* x = K + i * HD;
@@ -651,17 +650,14 @@ void key_bwd_chunk(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, con
         for (int64_t k = 0; k < D; ++k) y[k] = (g[k] + dks[k]) * std::min(x[k], T(1));
       }
     }
-    xw(K, HD, n, D, op.dKV[h].data(), Dv, Dv, dv + h * Dv, HDv);
-  }
-  if (stream) {
-    copy_out(s.dk + (b * s.R + r0) * HD, w.slab(0), sizeof(T) * n * HD, true);
-    copy_out(s.dv + (b * s.R + r0) * HDv, w.slab(1), sizeof(T) * n * HDv, true);
+    if (!xw_fast(K, HD, n, D, op.dKV[h].data(), Dv, Dv, StoreRow<T>{dv + h * Dv, HDv, stream}))
+      xw(K, HD, n, D, op.dKV[h].data(), Dv, Dv, dv + h * Dv, HDv);
   }
 }
 
 // Runs f(work, item) for item in [0, n) on up to num_threads threads (<= 0: OpenMP default), one Work per
 // thread.  Items write disjoint outputs, so the schedule does not affect the results; it is static (each
-// thread a contiguous run of items), so that the chunk a thread prefetches is usually its next one.
+// thread a contiguous run of items, neighbouring chunks in memory).
 template <typename T, typename F>
 void parallel_items(const Dims& d, int64_t n, int num_threads, F&& f) {
 #ifdef _OPENMP
@@ -745,6 +741,12 @@ uint32_t forward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const Que
   std::vector<std::vector<Mat<T>>> Wq(nq * B);
   for (int s = 0; s < nq; ++s)
     for (int64_t b = 0; b < B; ++b) Wq[s * B + b] = query_operand(d, queries[s], kv, b);
+  bool stream_q[2] = {false, false};
+  for (int s = 0; s < nq; ++s) {
+    const int64_t bytes = B * queries[s].R * H * d.Dv * int64_t(sizeof(T));
+    stream_q[s] = streamable(queries[s].out[0], bytes) &&
+                  (queries[s].n_attn < 2 || streamable(queries[s].out[1], bytes));
+  }
   const ItemMap chunks(queries, nq, B, kChunk);
   parallel_items<T>(d, chunks.total, num_threads, [&](Work<T>& w, int64_t item) {
     int s;
@@ -752,7 +754,7 @@ uint32_t forward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const Que
     chunks.locate(item, &s, &b, &c);
     const QuerySide<T>& q = queries[s];
     query_fwd_chunk(w, flags, d, eps, q, Wq[s * B + b].data(), b, c * kChunk, std::min(q.R, (c + 1) * kChunk),
-                    B * q.R * H * d.Dv * int64_t(sizeof(T)) >= kStreamBytes);
+                    stream_q[s]);
   });
   return flags.bits.load();
 }
@@ -795,7 +797,7 @@ uint32_t backward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const Qu
     const QuerySide<T>& q = queries[s];
     double* acc = partial.data() + pstart[s] + (b * groups.per_b[s] + g) * q.n_attn * HK;
     query_bwd_group(w, flags, d, eps, q, qop[s * B + b], b, g * G, std::min(q.R, (g + 1) * G), acc,
-                    B * q.R * H * D * int64_t(sizeof(T)) >= kStreamBytes);
+                    streamable(q.dq, B * q.R * H * D * int64_t(sizeof(T))));
   });
   // 2. Sum the partials into each key side's operands, in a fixed order.
   std::vector<KeyOperands<T>> kop(nk * B);
@@ -830,7 +832,8 @@ uint32_t backward(const Dims& d, T eps, const KeySide<T>* keys, int nk, const Qu
     chunks.locate(item, &s, &b, &c);
     const KeySide<T>& k = keys[s];
     key_bwd_chunk(w, flags, d, k, kop[s * B + b], b, c * kChunk, std::min(k.R, (c + 1) * kChunk),
-                  B * k.R * H * D * int64_t(sizeof(T)) >= kStreamBytes);
+                  streamable(k.dk, B * k.R * H * D * int64_t(sizeof(T))) &&
+                      streamable(k.dv, B * k.R * H * d.Dv * int64_t(sizeof(T))));
   });
   return flags.bits.load();
 }

@@ -174,6 +174,18 @@ class TestIOAttentionParity:
         for a, b in zip(got_g, ref_g):
             torch.testing.assert_close(a, b, **_grad_tols(dtype))
 
+    def test_outputs_above_the_streaming_threshold(self):
+        # Outputs >= 4 MiB are written with non-temporal stores (64-byte aligned buffers from the binding).
+        ins = io_inputs(1, 4100, 4100, 8, 32, seed=4)
+        got_o, got_g = _values_and_grads(_core_fn, ins, None, None)
+        ref_o, ref_g = _values_and_grads(io_attention_ref, ins, None, None)
+        assert got_o[0].numel() * 4 >= 4 << 20
+        assert all(o.data_ptr() % 64 == 0 for o in got_o)
+        for a, b in zip(got_o, ref_o):
+            torch.testing.assert_close(a, b, **_tols(torch.float32))
+        for a, b in zip(got_g, ref_g):
+            torch.testing.assert_close(a, b, **_grad_tols(torch.float32))
+
     def test_large_multi_group(self):
         ins = io_inputs(1, 1500, 2300, 2, 32, dtype=torch.float64, seed=9)
         mi, mo = random_mask(1, 1500, 0.9, seed=1), random_mask(1, 2300, 0.9, seed=2)
