@@ -273,10 +273,14 @@ struct NormalizeRow {  // row = [num_0 | num_1 | z_0 z_1 0..]: out_a[i] = num_a 
   T eps;
   int n_attn, npa;  // attentions, packets per attention
   bool stream;
+  const char* pf;   // prefetch (nullable): pf_per_row bytes of the next chunk per output row
+  int64_t pf_per_row;
   template <int NP>
   void row(int64_t i, const Packet<T>* acc) const {
     using namespace Eigen::internal;
     using P = Packet<T>;
+    if (pf)
+      for (int64_t o = 0; o < pf_per_row; o += 64) __builtin_prefetch(pf + i * pf_per_row + o, 0, 3);
     T z[kPacket<T>];
     pstoreu(z, padd(acc[NP - 1], pset1<P>(eps)));
     for (int a = 0; a < n_attn; ++a) {
@@ -526,12 +530,17 @@ void query_fwd_chunk(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
   T* scale = w.inv.data();
   for (int64_t i = 0; i < n; ++i) scale[i] = valid(s.mask, b * s.R + r0 + i) ? T(1) : T(0);
   const bool fused = Dv % kPacket<T> == 0;
+  // Spread over the heads' rows: prefetch of the next chunk of q (if it fits the same pattern).
+  const int64_t next_rows = std::min(kChunk, d.B * s.R - (b * s.R + r1));
+  const char* pf_next = next_rows == n ? reinterpret_cast<const char*>(s.q + (b * s.R + r1) * HD) : nullptr;
+  const int64_t pf_row = HD * int64_t(sizeof(T)) / H;
   T* R = w.R.data();
   for (int64_t h = 0; h < H; ++h) {
     const T* Q = w.X.data() + h * D;
     if (fused) {
       NormalizeRow<T> epi{{dst[0] + h * Dv, nA > 1 ? dst[1] + h * Dv : nullptr}, HDv, scale, eps,
-                          static_cast<int>(nA), static_cast<int>(Dv / kPacket<T>), stream};
+                          static_cast<int>(nA), static_cast<int>(Dv / kPacket<T>), stream,
+                          pf_next ? pf_next + h * n * pf_row : nullptr, pf_row};
       if (xw_fast(Q, HD, n, D, Wq[h].data(), NC, NC, epi)) continue;
     }
     xw(Q, HD, n, D, Wq[h].data(), NC, NC, R, NC);
