@@ -34,9 +34,7 @@ def _fwd(N: int, M: int, masked: bool = False):
         ins = io_inputs(1, N, M, H, D, seed=0)
         masks = (random_mask(1, N, 0.9, seed=1, min_valid=1), random_mask(1, M, 0.9, seed=2, min_valid=1)) \
             if masked else (None, None)
-        with torch.no_grad():
-            return (lambda: io_attention(*ins, *masks, backend="core"),
-                    lambda: io_attention_ref(*ins, *masks))
+        return lambda: io_attention(*ins, *masks, backend="core"), lambda: io_attention_ref(*ins, *masks)
     return make
 
 

@@ -9,8 +9,8 @@ points S in {16384, 8192, 4096}, C = 256 as 8 heads x 32, batch 1, float32.
   includes the forward.  The error column is the largest gradient error relative to that gradient's largest
   magnitude.
 
-Quick mode: the 1024 x 4096 forward only (bm_io_attention's quick cases cover the paper-size forward and
-backward of the same kernels; this keeps the quick run short).
+Quick mode: no case (bm_io_attention's quick cases run the same kernels at paper size, forward and backward;
+each case costs four subprocesses, and the whole quick table must stay under two minutes).
 """
 from __future__ import annotations
 
@@ -46,12 +46,12 @@ def _bwd(L: int, S: int):
 
 
 def cases(quick: bool) -> list[Case]:
-    sizes = [(1024, 4096)] if quick else [(n, m) for n in (4800, 1024) for m in (16384, 8192, 4096)]
+    if quick:
+        return []
+    sizes = [(n, m) for n in (4800, 1024) for m in (16384, 8192, 4096)]
     out = []
     for L, S in sizes:
         extra = {"L": L, "S": S, "C": H * D}
         out.append(Case("linear_attention", f"fwd L={L} S={S}", _fwd(L, S), tol=1e-4, extra=extra))
-        if not quick:
-            out.append(Case("linear_attention", f"bwd L={L} S={S}", _bwd(L, S), tol=1e-4, compare=rel_err,
-                            extra=extra))
+        out.append(Case("linear_attention", f"bwd L={L} S={S}", _bwd(L, S), tol=1e-4, compare=rel_err, extra=extra))
     return out
