@@ -21,6 +21,13 @@
 // So results are deterministic and independent of the thread count.  Masked rows have phi = 0 and 1/z = 0:
 // they add nothing to the reductions and get zero outputs and gradients.  Each chunk of every floating input
 // is also checked for NaN/Inf on its first touch (the functions return a bit set of the offending inputs).
+//
+// The products are small (n <= 128 rows, D = Dv = 32 in the paper) and run as register-blocked micro-kernels
+// whose epilogues finish each output row in registers (normalisation, chain rule through phi) and write it
+// once, with non-temporal stores for large outputs; the forward also prefetches the next query chunk from the
+// epilogue.  Measured on the 4800 + 16384 token IO-Layer forward (1 thread, CPU time, busy machine): a
+// per-(batch, head) walk with Eigen GEMMs 58 ms; token-major chunks 38 ms; + these micro-kernels 28 ms; + fused
+// epilogues / phi / NaN scan, streaming stores, prefetch ~24 ms.
 #include "linear_attention.h"
 
 #include <Eigen/Core>
@@ -52,10 +59,6 @@ template <typename T>
 using MapMat = Eigen::Map<Mat<T>>;
 template <typename T>
 using CMapMat = Eigen::Map<const Mat<T>>;
-template <typename T>
-using CMapRow = Eigen::Map<const Eigen::Matrix<T, 1, Eigen::Dynamic>>;
-template <typename T>
-using MapRow = Eigen::Map<Eigen::Matrix<T, 1, Eigen::Dynamic>>;
 
 constexpr int64_t kChunk = 128;  // tokens per chunk
 constexpr int64_t kGroup = 8;    // chunks per reduction task
@@ -591,7 +594,6 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
       check_chunk(f, s.grad[a], s.bit_grad[a], b, s.R, HDv, c0, c1);
     }
     phi_chunk(w, f, s.q, s.bit_q, s.mask, b, s.R, HD, c0, c1);
-    T* dqd = dq;
     T* dN = w.dN.data();
     T* R = w.R.data();
     for (int64_t h = 0; h < H; ++h) {
@@ -608,12 +610,12 @@ void query_bwd_group(Work<T>& w, Flags& f, const Dims& d, T eps, const QuerySide
         }
       }
       // dphi(q) = dN Wb;  dq = dphi(q) * phi'(q)
-      if (!xw_fast(dN, Kb, n, Kb, op.Wb[h].data(), D, D, DphiRow<T>{dqd + h * D, HD, Q, HD, nullptr, stream})) {
+      if (!xw_fast(dN, Kb, n, Kb, op.Wb[h].data(), D, D, DphiRow<T>{dq + h * D, HD, Q, HD, nullptr, stream})) {
         xw(dN, Kb, n, Kb, op.Wb[h].data(), D, D, R, D);
         for (int64_t i = 0; i < n; ++i) {
           const T* x = Q + i * HD;
           const T* g = R + i * D;
-          T* y = dqd + i * HD + h * D;
+          T* y = dq + i * HD + h * D;
           for (int64_t k = 0; k < D; ++k) y[k] = g[k] * std::min(x[k], T(1));
         }
       }
@@ -665,21 +667,28 @@ void key_bwd_chunk(Work<T>& w, Flags& f, const Dims& d, const KeySide<T>& s, con
 }
 
 // Runs f(work, item) for item in [0, n) on up to num_threads threads (<= 0: OpenMP default), one Work per
-// thread.  Items write disjoint outputs, so the schedule does not affect the results; it is static (each
-// thread a contiguous run of items, neighbouring chunks in memory).
+// thread (allocated before the parallel region, so that std::bad_alloc reaches the caller).  Items write
+// disjoint outputs, so the schedule does not affect the results; it is static (each thread a contiguous run of
+// items, neighbouring chunks in memory).
 template <typename T, typename F>
 void parallel_items(const Dims& d, int64_t n, int num_threads, F&& f) {
+  if (n == 0) return;
 #ifdef _OPENMP
   const int64_t want = num_threads > 0 ? num_threads : omp_get_max_threads();
 #else
   const int64_t want = 1;
 #endif
   const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(want, n)));
-  (void)nt;
-  if (n == 0) return;
+  std::vector<Work<T>> works;
+  works.reserve(nt);
+  for (int t = 0; t < nt; ++t) works.emplace_back(d);
 #pragma omp parallel num_threads(nt)
   {
-    Work<T> w(d);
+#ifdef _OPENMP
+    Work<T>& w = works[omp_get_thread_num()];
+#else
+    Work<T>& w = works[0];
+#endif
 #pragma omp for schedule(static)
     for (int64_t i = 0; i < n; ++i) f(w, i);
     store_fence();
