@@ -10,7 +10,9 @@ read from a BOP cache, DataLoader, forward, losses, backward, clipping, AdamW), 
 Each variant runs the real training step (:meth:`posematcher.train.Trainer.train_step` inside
 :meth:`Trainer.fit`: DataLoader, forward, losses, backward, clipping, AdamW) for ``--steps`` steps; the first
 step of each run is dropped (start-up) and the figure is the median of the remaining steps' samples/s over all
-rounds.  Variants are interleaved round by round so that machine load affects them alike.
+rounds.  Variants are interleaved round by round so that machine load affects them alike.  On a shared machine
+the wall-clock figure follows the load; ``samples_per_cpu_s`` (samples per CPU-second of the training process,
+data loading included for 0 workers, excluded for worker variants) is the load-robust figure at 1 thread.
 
 Variant names: ``fp32`` / ``bf16`` (autocast precision), ``-cl`` channels-last, ``-wN`` N DataLoader workers,
 ``-torch`` the torch reference ops instead of the C++ kernels.
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -49,7 +52,8 @@ def parse_variant(name: str) -> dict:
     return v
 
 
-def run_variant(base, variant: dict, steps: int, datasets, loss) -> list[float]:
+def run_variant(base, variant: dict, steps: int, datasets, loss) -> tuple[list[float], list[float]]:
+    """(wall-clock samples/s, samples per CPU-second of this process) of each step but the first."""
     import torch
 
     from posematcher.model import build_model
@@ -62,9 +66,19 @@ def run_variant(base, variant: dict, steps: int, datasets, loss) -> list[float]:
         model = build_model(cfg.model, use_kernels=cfg.use_kernels)
         tr = Trainer(cfg, model, datasets[0], loss, summary_every_s=-1)
         tr.save = lambda: None  # no checkpoint I/O in the measurement
+        ends: list[float] = []
+        step = tr.train_step
+
+        def timed(batch):
+            row = step(batch)
+            ends.append(time.process_time())
+            return row
+
+        tr.train_step = timed
         tr.fit()
         rows = read_csv(Path(d) / "log.csv")
-    return [float(r["samples_per_s"]) for r in rows[1:]]
+    cpu = [cfg.batch_size / (b - a) for a, b in zip(ends, ends[1:]) if b > a]
+    return [float(r["samples_per_s"]) for r in rows[1:]], cpu
 
 
 def accuracy(base, datasets, loss, n: int) -> dict:
@@ -131,16 +145,22 @@ def main(argv=None) -> int:
     names = [v for v in args.variants.split(",") if v]
     variants = {n: parse_variant(n) for n in names}
     samples: dict[str, list[float]] = {n: [] for n in names}
+    cpu: dict[str, list[float]] = {n: [] for n in names}
     t0 = time.perf_counter()
     for r in range(args.rounds):
         for n in names:
-            samples[n] += run_variant(base, variants[n], args.steps, datasets, loss)
-            print(f"round {r} {n}: {statistics.median(samples[n]):.3f} samples/s so far", file=sys.stderr)
+            wall, per_cpu = run_variant(base, variants[n], args.steps, datasets, loss)
+            samples[n] += wall
+            cpu[n] += per_cpu
+            print(f"round {r} {n}: {statistics.median(samples[n]):.3f} samples/s, "
+                  f"{statistics.median(cpu[n]) if cpu[n] else float('nan'):.3f} samples/CPU-s so far", file=sys.stderr)
     res = {"preset": args.preset, "batch_size": base.batch_size, "crop": base.crop,
            "points_per_template": base.points_per_template, "threads": torch.get_num_threads(), "core": HAS_CORE,
            "seconds": round(time.perf_counter() - t0, 1),
            "samples_per_s": {n: round(statistics.median(s), 3) for n, s in samples.items() if s},
-           "samples_per_s_max": {n: round(max(s), 3) for n, s in samples.items() if s}}
+           "samples_per_s_max": {n: round(max(s), 3) for n, s in samples.items() if s},
+           "samples_per_cpu_s": {n: round(statistics.median(s), 3) for n, s in cpu.items() if s},
+           "load_average": [round(x, 2) for x in os.getloadavg()]}
     if args.accuracy:
         res["bf16_accuracy"] = accuracy(base, datasets, loss, args.accuracy)
     print(json.dumps(res, indent=2))
