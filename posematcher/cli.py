@@ -1,16 +1,19 @@
 """``posematcher`` command line: one subcommand per function ``add_<name>(subparsers)``.
 
-To add a subcommand (demo, train, build-template, estimate, evaluate, bench): write ``add_<name>(sub)`` that
-registers its parser with ``set_defaults(func=run)``, ``run(args) -> int``, and append it to ``SUBCOMMANDS``.
+Subcommands: demo, render, make-benchmark, train, build-template, estimate, evaluate, bench.  To add one: write
+``add_<name>(sub)`` that registers its parser with ``set_defaults(func=run)``, ``run(args) -> int``, and append
+it to ``SUBCOMMANDS``.  ``train`` is registered by ``posematcher.train.cli.register`` when the trainer is present.
 Import heavy modules inside ``run`` so ``posematcher --help`` stays fast.
 
-Library errors (ValueError, TypeError, FileNotFoundError, a missing optional package) print one line on stderr
-and exit with code 2, without a traceback.
+Library errors (ValueError, TypeError, OSError such as a missing file, a missing optional package, EGL being
+unavailable) and usage errors print one line on stderr and exit with code 2, without a traceback.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 from typing import Callable, Sequence
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS"]
@@ -97,15 +100,366 @@ def _run_make_benchmark(args) -> int:
     return 0
 
 
-SUBCOMMANDS: list[Callable] = [add_render, add_make_benchmark]
+# ------------------------------------------------------------------------------------------- shared flags
+
+def _ints(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+
+
+def _floats(n: int, what: str):
+    def parse(s: str) -> tuple[float, ...]:
+        try:
+            v = tuple(float(x) for x in s.replace(" ", "").split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}") from None
+        if len(v) != n:
+            raise argparse.ArgumentTypeError(f"expected {what} ({n} numbers), got {s!r}")
+        return v
+    return parse
+
+
+def _network_flags(p, template: bool = False) -> None:
+    p.add_argument("--weights", default=None,
+                   help="network weights (.safetensors); default: posematcher/weights/cpu_small.safetensors when "
+                        "present, else a seeded random initialisation (with a notice); 'random' forces it")
+    p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops instead of the C++ kernels")
+    p.add_argument("--grayscale", action="store_true",
+                   help="grayscale backbone input (ablation; needs weights trained that way)")
+    p.add_argument("--layer", choices=("io", "onepose"), default=None,
+                   help="attention layer type (ablation; needs weights trained that way)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+
+
+def _overrides(args) -> dict:
+    ov: dict = {}
+    if getattr(args, "grayscale", False):
+        ov["backbone"] = {"grayscale": True}
+    if getattr(args, "layer", None):
+        ov.setdefault("transformer", {})["layer_type"] = args.layer
+    return ov
+
+
+def _threads(args) -> None:
+    if getattr(args, "threads", None):
+        if args.threads < 1:
+            raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(int(args.threads))
+
+
+def _read_image(path: str):
+    import cv2
+    import numpy as np
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"image: no such file {path!r}")
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"image: {path!r} is not a readable image file")
+    if img.dtype != np.uint8:
+        img = np.clip(img / 256.0, 0, 255).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = np.ascontiguousarray(img[..., ::-1])
+    if img.ndim != 3 and img.ndim != 2:
+        raise ValueError(f"image: {path!r} has an unsupported shape {list(img.shape)}")
+    return img
+
+
+def _read_K(args):
+    """K from --K (fx,fy,cx,cy or 9 numbers) or --camera FILE (BOP camera.json, {"cam_K": [9]} or {"K": 3x3})."""
+    import numpy as np
+
+    if args.K is not None and args.camera is not None:
+        raise ValueError("--K, --camera: give one of them")
+    if args.K is not None:
+        try:
+            v = [float(x) for x in args.K.replace(" ", "").split(",")]
+        except ValueError:
+            raise ValueError(f"--K: expected fx,fy,cx,cy or 9 comma-separated numbers, got {args.K!r}") from None
+        if len(v) == 4:
+            return np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
+        if len(v) == 9:
+            return np.array(v).reshape(3, 3)
+        raise ValueError(f"--K: expected fx,fy,cx,cy or 9 numbers, got {len(v)} numbers")
+    if args.camera is None:
+        raise ValueError("--K or --camera: the query's intrinsics are needed")
+    p = Path(args.camera)
+    if not p.is_file():
+        raise FileNotFoundError(f"--camera: no such file {args.camera!r}")
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--camera: {args.camera!r} is not valid JSON ({exc})") from None
+    try:
+        if isinstance(d, dict) and "cam_K" in d:
+            return np.asarray(d["cam_K"], np.float64).reshape(3, 3)
+        if isinstance(d, dict) and "K" in d:
+            return np.asarray(d["K"], np.float64).reshape(3, 3)
+        if isinstance(d, dict) and all(k in d for k in ("fx", "fy", "cx", "cy")):
+            return np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1.0]], np.float64)
+        if isinstance(d, list):
+            return np.asarray(d, np.float64).reshape(3, 3)
+    except (TypeError, ValueError):
+        pass
+    raise ValueError(f"--camera: {args.camera!r}: expected {{fx, fy, cx, cy}} (BOP camera.json), {{\"cam_K\": [9]}}, "
+                     f"{{\"K\": [[3x3]]}} or a 3x3 list")
+
+
+# ------------------------------------------------------------------------------------------------- demo
+
+def add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="end-to-end demo on a procedural object (render, template, poses, viz)",
+                       description="Renders a procedurally textured box (reference views and queries), builds its "
+                                   "template with the shipped weights, estimates each query's pose, prints the ADD "
+                                   "errors and the ADD(-S)@0.1d rate, and writes visualisation PNGs; then runs the "
+                                   "SIFT baseline on the same queries. Offline; a few minutes on two cores.")
+    p.add_argument("--out", default="posematcher_demo", help="output folder (default: posematcher_demo)")
+    p.add_argument("--weights", default=None, help="weights (.safetensors; default: the shipped ones, else random "
+                                                   "initialisation with a notice)")
+    p.add_argument("--refs", type=int, default=60, help="reference views (default 60)")
+    p.add_argument("--queries", type=int, default=12, help="query views (default 12)")
+    p.add_argument("--points", type=int, default=4096, help="template points (default 4096)")
+    p.add_argument("--size", type=_size, default=(320, 240), help="render WIDTHxHEIGHT (default 320x240)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-sift", action="store_true", help="skip the SIFT baseline")
+    p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from posematcher.demo import run_demo
+
+    _threads(args)
+    run_demo(args.out, weights=args.weights, refs=args.refs, queries=args.queries, points=args.points,
+             size=args.size, seed=args.seed, use_kernels=not args.no_kernels, sift=not args.no_sift,
+             progress=not args.no_progress)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------- train
+
+def add_train(sub) -> None:
+    try:
+        from posematcher.train.cli import register
+    except ImportError:
+        register = None
+    if register is not None:
+        register(sub)
+        return
+    p = sub.add_parser("train", help="train PoseMatcher (the trainer is not in this build)",
+                       description="Trains PoseMatcher on a BOP render cache (posematcher.train).")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_run_train_missing)
+
+
+def _run_train_missing(args) -> int:
+    raise ImportError("train: the trainer (posematcher.train.cli) is not part of this build yet")
+
+
+# ---------------------------------------------------------------------------------------- build-template
+
+def add_build_template(sub) -> None:
+    p = sub.add_parser("build-template", help="build an object's template from posed reference views (BOP)",
+                       description="Samples up to --points keypoints over the masks of the reference views of "
+                                   "an object (a BOP split with depth and mask_visib: our make-benchmark `train`, "
+                                   "or a BOP dataset's training images), extracts their coarse and fine features "
+                                   "with the network and back-projects them; writes a safetensors template.")
+    p.add_argument("--bop", required=True, help="BOP dataset folder")
+    p.add_argument("--obj-id", type=int, required=True, help="object id")
+    p.add_argument("--split", default="train", help="reference split (default: train)")
+    p.add_argument("--out", required=True, help="output .safetensors file")
+    p.add_argument("--points", type=int, default=16384, help="point budget (default 16384)")
+    p.add_argument("--view-percent", type=float, default=100.0,
+                   help="percentage of the views, farthest-point sampled over orientations (default 100)")
+    p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="keypoint sampling")
+    p.add_argument("--crop", type=int, default=256, help="template crop size (default 256)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    _network_flags(p, template=True)
+    p.set_defaults(func=_run_build_template)
+
+
+def _run_build_template(args) -> int:
+    from posematcher.pose import ReferenceViews, build_template
+
+    _threads(args)
+    views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
+    tpl = build_template(views, weights=args.weights, max_points=args.points, sampling=args.sampling,
+                         view_percent=args.view_percent, crop_size=args.crop, seed=args.seed,
+                         use_kernels=not args.no_kernels, overrides=_overrides(args) or None,
+                         progress=not args.no_progress)
+    tpl.save(args.out)
+    print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views} of {len(views)} views of object "
+          f"{args.obj_id} in {tpl.meta['seconds']} s (weights {tpl.weights_id})")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------- estimate
+
+def add_estimate(sub) -> None:
+    p = sub.add_parser("estimate", help="estimate an object's pose in one image from its template",
+                       description="Box zoom-in crop, the network, PnP RANSAC and 3D refinement. Prints the pose "
+                                   "as JSON (R row-major, t in mm, object to camera); no pose is not an error "
+                                   "(R and t are null, with the reason).")
+    p.add_argument("--template", required=True, help="template .safetensors (posematcher build-template)")
+    p.add_argument("--image", required=True, help="query image file (RGB)")
+    p.add_argument("--K", default=None, help="intrinsics fx,fy,cx,cy (or 9 numbers, row-major)")
+    p.add_argument("--camera", default=None, help="intrinsics JSON: BOP camera.json, {cam_K: [9]} or {K: 3x3}")
+    p.add_argument("--bbox", type=_floats(4, "x,y,w,h"), default=None,
+                   help="object box x,y,w,h in pixels (default: the whole image)")
+    p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
+    p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
+    p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d", help="refinement (default 3d)")
+    p.add_argument("--out", default=None, help="also write the result JSON here")
+    p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
+    p.add_argument("--weights", default=None, help="weights (must be the template's; default as build-template)")
+    p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.set_defaults(func=_run_estimate)
+
+
+def _run_estimate(args) -> int:
+    import numpy as np
+
+    from posematcher.pose import PoseEstimator, Template
+
+    _threads(args)
+    K = _read_K(args)
+    img = _read_image(args.image)
+    tpl = Template.load(args.template)
+    ov = {"fine": {"enabled": True}} if args.refine == "2d" else None
+    est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels, overrides=ov,
+                        crop_size=args.crop_size, reproj_px=args.reproj_px, refine=args.refine)
+    res = est.estimate(img, K, args.bbox)
+    out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
+           "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
+           "n_matches": res.n_matches, "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
+           "reason": res.reason, "timings_ms": {k: round(v, 2) for k, v in res.timings.items()},
+           "obj_id": tpl.obj_id}
+    text = json.dumps(out, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    if args.viz:
+        from posematcher.eval.viz import draw_estimate, save_png
+        from posematcher.pose.views import check_rgb
+
+        rgb = check_rgb(img)
+        box = args.bbox if args.bbox is not None else (0.0, 0.0, float(rgb.shape[1]), float(rgb.shape[0]))
+        save_png(args.viz, draw_estimate(rgb, K, res, None, None, tpl.pts3d.double().numpy(), None, box,
+                                         f"obj {tpl.obj_id}" + (f": {res.reason}" if res.reason else "")))
+        print(f"wrote {args.viz}", file=sys.stderr)
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------- evaluate
+
+def add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="evaluate posematcher or the SIFT baseline on a BOP dataset",
+                       description="Per object and mean: ADD(-S)@0.1d, 2D projection @5 px, 5 cm 5 deg and the "
+                                   "translation accuracy over thresholds; writes summary.json, results.md/.csv, "
+                                   "queries.csv, curves.csv, PNG plots and a BOP results CSV to --out.")
+    p.add_argument("--bop", required=True, help="BOP dataset folder (e.g. from make-benchmark)")
+    p.add_argument("--split", default="test", help="evaluated split (default: test)")
+    p.add_argument("--ref-split", default="train", help="reference views split (default: train)")
+    p.add_argument("--objects", default=None, help="comma-separated object ids (or names); default: all")
+    p.add_argument("--method", choices=("posematcher", "sift"), default="posematcher")
+    p.add_argument("--out", default=None, help="output folder (default: runs/eval_<method>)")
+    p.add_argument("--max-queries", type=int, default=None, help="at most this many queries per object")
+    p.add_argument("--detections", default=None,
+                   help="boxes: a BOP detections JSON, or 'gt' (default: the dataset's detections named in its "
+                        "dataset_info.json, else the ground-truth visible boxes)")
+    p.add_argument("--points", type=int, default=16384, help="template points (default 16384)")
+    p.add_argument("--template-percent", type=float, default=100.0,
+                   help="percentage of reference views (10/25/50/75/100; farthest-point over orientations)")
+    p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="template keypoint sampling")
+    p.add_argument("--prune", type=float, default=None,
+                   help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")
+    p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d",
+                   help="3d: PnP + 3D refinement (default); 2d: PnP on the 2D fine matcher's keypoints; none")
+    p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
+    p.add_argument("--reproj-px", type=float, default=None, help="PnP RANSAC threshold, crop pixels")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--viz", default=None, metavar="DIR", help="write visualisation PNGs here")
+    p.add_argument("--viz-max", type=int, default=5, help="visualisations per object (default 5)")
+    p.add_argument("--templates", default=None, metavar="DIR",
+                   help="where templates are cached and reused (default: OUT/templates)")
+    p.add_argument("--no-progress", action="store_true")
+    _network_flags(p)
+    p.set_defaults(func=_run_evaluate)
+
+
+def _run_evaluate(args) -> int:
+    from posematcher.eval import EvalConfig, evaluate
+
+    _threads(args)
+    out = args.out or f"runs/eval_{args.method}"
+    cfg = EvalConfig(method=args.method, split=args.split, ref_split=args.ref_split,
+                     objects=args.objects, max_queries=args.max_queries, detections=args.detections,
+                     weights=args.weights, use_kernels=not args.no_kernels, template_points=args.points,
+                     template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
+                     refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
+                     reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
+                     templates_dir=args.templates)
+    evaluate(args.bop, out, cfg, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))
+    print((Path(out) / "results.md").read_text(), end="")
+    print(f"outputs in {out}/ (summary.json, results.md, results.csv, queries.csv, curves.csv, accuracy_curves.png, "
+          f"rates.png, BOP results CSV)" + (f"; visualisations in {args.viz}/" if args.viz else ""))
+    return 0
+
+
+# -------------------------------------------------------------------------------------------------- bench
+
+def add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="the kernel/pipeline benchmarks (bench/run_all.py; arguments pass through)",
+                       description="Runs bench/run_all.py's main with the remaining arguments (a source checkout "
+                                   "is needed), e.g. `posematcher bench --quick --only bm_pipeline`; "
+                                   "`posematcher bench -- --help` shows run_all's options.")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="arguments for bench/run_all.py")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args) -> int:
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "bench" / "run_all.py"
+    if not path.is_file():
+        raise FileNotFoundError(f"bench: {path} not found (the benchmarks live in a source checkout)")
+    spec = importlib.util.spec_from_file_location("posematcher_bench_run_all", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rest = list(args.args)
+    if rest[:1] == ["--"]:
+        rest = rest[1:]
+    return int(mod.main(rest) or 0)
+
+
+SUBCOMMANDS: list[Callable] = [add_demo, add_render, add_make_benchmark, add_train, add_build_template,
+                               add_estimate, add_evaluate, add_bench]
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (exit code 2), as the library errors."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from posematcher import __version__
 
-    ap = argparse.ArgumentParser(prog="posematcher", description="PoseMatcher: one-shot 6D object pose estimation")
+    ap = _Parser(prog="posematcher", description="PoseMatcher: one-shot 6D object pose estimation")
     ap.add_argument("--version", action="version", version=f"posematcher {__version__}")
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in SUBCOMMANDS:
         add(sub)
     return ap
@@ -113,15 +467,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
-    args = ap.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"] and argv[1:2] not in (["-h"], ["--help"]):
+        args = argparse.Namespace(command="bench", args=argv[1:], func=_run_bench)   # pass everything through
+    else:
+        args = ap.parse_args(argv)
     if getattr(args, "func", None) is None:
         ap.print_help(sys.stderr)
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as exc:
+    except (ValueError, TypeError, OSError, ImportError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"posematcher {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        if "EGL" not in str(exc) and "GL context" not in str(exc):
+            raise
+        print(f"posematcher {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"posematcher {args.command}: interrupted", file=sys.stderr)

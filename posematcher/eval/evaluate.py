@@ -1,0 +1,367 @@
+"""``posematcher evaluate``: one-shot pose estimation over a BOP dataset, per object and mean.
+
+For each object: a template from the reference split (``--ref-split``, default ``train``: our ``make-benchmark``
+references, or a BOP dataset's training images) -- or the SIFT index for ``--method sift`` -- then every query
+of the evaluated split (``test_targets_bop19.json`` when present, else every annotated instance), cropped around
+its box (the dataset's detections when ``dataset_info.json`` names them or ``--detections FILE`` is given,
+else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.metrics`; outputs in ``out``:
+
+* ``summary.json`` (fixed schema, :func:`~posematcher.eval.metrics.validate_summary`), ``results.md`` and
+  ``results.csv`` (per object + mean), ``queries.csv`` (per query), ``curves.csv``, ``accuracy_curves.png``,
+  ``rates.png``, ``<method>_<dataset>-<split>.csv`` (BOP results), ``run.json`` (the settings),
+  ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by later runs with the same settings),
+  and ``viz/`` PNGs with ``viz_dir``.
+
+Ablations (:class:`EvalConfig`): ``prune`` (percent pruned after each IO-Layer, 10-90; the paper: 50),
+``template_percent`` (10/25/50/75/100 of the reference views, farthest-point over orientations),
+``refine`` (``3d`` / ``2d`` / ``none``), ``grayscale`` and ``layer`` (``io`` / ``onepose``: these two change the
+network, so trained weights must have been trained that way).
+
+Example:
+    >>> s = evaluate("data/hope_bench", "runs/sift", EvalConfig(method="sift", objects=(1, 2)))     # doctest: +SKIP
+    >>> s["mean"]["add_s_01d"]                                                                      # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
+
+METHODS = ("posematcher", "sift")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Settings of :func:`evaluate` (see the module docstring)."""
+    method: str = "posematcher"
+    split: str = "test"
+    ref_split: str = "train"
+    objects: tuple[int, ...] | None = None
+    max_queries: int | None = None          # per object (the first ones)
+    detections: str | None = None           # a detections JSON, "gt", or None = the dataset's (else gt)
+    weights: str | None = None
+    use_kernels: bool = True
+    template_points: int = 16384
+    template_percent: float = 100.0
+    sampling: str = "uniform"
+    template_crop: int = 256
+    prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
+    refine: str = "3d"
+    grayscale: bool = False
+    layer: str | None = None                # "io" | "onepose" | None (the network's config)
+    crop_size: int = 256
+    reproj_px: float | None = None          # None = the method's default
+    seed: int = 0
+    viz_dir: str | None = None
+    viz_max: int = 5                        # per object
+    templates_dir: str | None = None        # default: OUT/templates
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method: expected one of {METHODS}, got {self.method!r}")
+        if self.prune is not None and not 0 <= self.prune < 100:
+            raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
+        if not 0 < self.template_percent <= 100:
+            raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
+        if self.max_queries is not None and self.max_queries < 1:
+            raise ValueError(f"max_queries: expected >= 1, got {self.max_queries!r}")
+        if self.layer not in (None, "io", "onepose"):
+            raise ValueError(f"layer: expected 'io' or 'onepose', got {self.layer!r}")
+        if self.refine not in ("3d", "2d", "none"):
+            raise ValueError(f"refine: expected '3d', '2d' or 'none', got {self.refine!r}")
+
+
+def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:
+    """The network config changes of the ablation flags."""
+    ov: dict[str, dict] = {}
+    if cfg.prune is not None:
+        ov.setdefault("transformer", {})["prune_keep"] = (round(1.0 - cfg.prune / 100.0, 6),) * (n_layers - 1)
+    if cfg.layer is not None:
+        ov.setdefault("transformer", {})["layer_type"] = cfg.layer
+    if cfg.grayscale:
+        ov["backbone"] = {"grayscale": True}
+    if cfg.refine == "2d":
+        ov["fine"] = {"enabled": True}
+    return ov
+
+
+def parse_objects(spec: str | Sequence | None, ds) -> tuple[int, ...] | None:
+    """Object ids from ``"1,5,hope/ketchup"`` (ids, or names of the dataset's ``models/objects.json``);
+    ValueError naming an unknown one."""
+    if spec is None:
+        return None
+    items = [s.strip() for s in (spec.split(",") if isinstance(spec, str) else map(str, spec)) if s.strip()]
+    if not items:
+        raise ValueError("objects: expected a comma-separated list of object ids")
+    names: dict[str, int] = {}
+    p = ds.models_dir / "objects.json"
+    if p.is_file():
+        try:
+            for k, v in json.loads(p.read_text()).items():
+                n = v.get("name", "") if isinstance(v, dict) else str(v)
+                names[n] = int(k)
+                names[n.split("/")[-1]] = int(k)
+        except (json.JSONDecodeError, ValueError, AttributeError):
+            names = {}
+    out = []
+    for it in items:
+        if it.isdigit():
+            oid = int(it)
+        elif it in names:
+            oid = names[it]
+        else:
+            raise ValueError(f"objects: {it!r} is neither an object id nor an object name of {ds.root} "
+                             f"(objects: {ds.obj_ids})")
+        if oid not in ds.obj_ids:
+            raise ValueError(f"objects: unknown object id {oid}; {ds.root} has objects {ds.obj_ids}")
+        out.append(oid)
+    return tuple(dict.fromkeys(out))
+
+
+def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
+    """(scene_id, im_id, obj_id, gt_idx) of the evaluated instances."""
+    tpath = ds.root / "test_targets_bop19.json"
+    out = []
+    if tpath.is_file() and ds.split.startswith("test"):
+        for tg in ds.test_targets():
+            if obj_ids is not None and tg["obj_id"] not in obj_ids:
+                continue
+            if tg["scene_id"] not in ds.scene_ids:
+                continue
+            gts = ds.gts(tg["scene_id"], tg["im_id"])
+            ks = [k for k, g in enumerate(gts) if g[0] == tg["obj_id"]][: int(tg.get("inst_count", 1))]
+            out += [(tg["scene_id"], tg["im_id"], tg["obj_id"], k) for k in ks]
+    else:
+        out = [(x.scene_id, x.im_id, x.obj_id, x.gt_idx)
+               for x in ds.instances(0.1, 64, None if obj_ids is None else sorted(obj_ids))]
+    return out
+
+
+def _detection_source(root: Path, cfg: EvalConfig) -> tuple[str, dict | None]:
+    from ..data.bop import load_detections
+
+    if cfg.detections == "gt":
+        return "gt", None
+    if cfg.detections is not None:
+        return str(cfg.detections), load_detections(cfg.detections)
+    info = root / "dataset_info.json"
+    if info.is_file():
+        try:
+            name = json.loads(info.read_text()).get("detections")
+        except json.JSONDecodeError:
+            name = None
+        if name and (root / name).is_file():
+            return name, load_detections(root / name)
+    return "gt", None
+
+
+def _iou(a, b) -> float:
+    ax0, ay0, aw, ah = a
+    bx0, by0, bw, bh = b
+    ix = max(0.0, min(ax0 + aw, bx0 + bw) - max(ax0, bx0))
+    iy = max(0.0, min(ay0 + ah, by0 + bh) - max(ay0, by0))
+    inter = ix * iy
+    u = aw * ah + bw * bh - inter
+    return inter / u if u > 0 else 0.0
+
+
+def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
+    info = ds.scene_gt_info(sid).get(im, []) if (ds.split_dir / f"{sid:06d}" / "scene_gt_info.json").is_file() \
+        else []
+    gt_box = [float(x) for x in info[k]["bbox_visib"]] if k < len(info) else None
+    if gt_box is not None and gt_box[2] <= 0:
+        gt_box = None
+    if dets is None:
+        return gt_box
+    cands = [d for d in dets.get((sid, im), []) if d["obj_id"] == oid]
+    if not cands:
+        return None
+    if gt_box is None or len(cands) == 1:
+        return cands[0]["bbox"]
+    return max(cands, key=lambda d: _iou(d["bbox"], gt_box))["bbox"]
+
+
+def _template_ok(tpl, want: dict) -> bool:
+    m = tpl.meta
+    return all(m.get(k) == v for k, v in want.items())
+
+
+def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
+             log: Callable[[str], None] | None = None, on_query: Callable[[dict], None] | None = None) -> dict:
+    """Runs the evaluation (module docstring) and returns the ``summary.json`` dict.  ``on_query(record)`` is
+    called after each query (the demo prints from it)."""
+    from tqdm import tqdm
+
+    from ..data.bop import BopDataset
+    from ..ops import ModelIndex
+    from ..pose import PoseEstimator, ReferenceViews, SiftEstimator, Template, build_template
+    from ..pose.weights import load_model
+    from . import report
+    from .metrics import model_points_for_metrics, pose_errors, rates, summary_dict
+    from .viz import draw_estimate, save_png
+
+    cfg = cfg or EvalConfig()
+    log = log or (lambda s: None)
+    root = Path(bop_dir)
+    ds = BopDataset(root, split=cfg.split)
+    ref_ds = BopDataset(root, split=cfg.ref_split)
+    obj_ids = parse_objects(cfg.objects, ds) if cfg.objects is not None else None
+    queries = _queries(ds, None if obj_ids is None else set(obj_ids))
+    by_obj: dict[int, list] = {}
+    for q in queries:
+        by_obj.setdefault(q[2], []).append(q)
+    if cfg.max_queries is not None:
+        by_obj = {k: v[: cfg.max_queries] for k, v in by_obj.items()}
+    if obj_ids is not None:
+        missing = [o for o in obj_ids if o not in by_obj]
+        if missing:
+            raise ValueError(f"objects: no query of object(s) {missing} in {ds.split_dir}")
+    if not by_obj:
+        raise ValueError(f"{ds.split_dir}: no query to evaluate")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    det_name, dets = _detection_source(root, cfg)
+    log(f"evaluate {cfg.method} on {root} ({cfg.split}): {sum(map(len, by_obj.values()))} queries of "
+        f"{len(by_obj)} objects; boxes: {det_name}")
+    names = {}
+    onames = ds.models_dir / "objects.json"
+    if onames.is_file():
+        try:
+            names = {k: (v.get("name", "") if isinstance(v, dict) else str(v))
+                     for k, v in json.loads(onames.read_text()).items()}
+        except (json.JSONDecodeError, AttributeError):
+            names = {}
+    sym_ids = set(ds.symmetric_obj_ids)
+    model = None
+    wid = None
+    ov = network_overrides(cfg)
+    if cfg.method == "posematcher":
+        model, wid = load_model(cfg.weights, use_kernels=cfg.use_kernels, overrides=ov)
+        log(f"network {model.config.name} ({wid}), kernels {'on' if cfg.use_kernels else 'off'}")
+    tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
+    records: list[dict] = []
+    per_obj: dict[int, dict] = {}
+    diameters = {}
+    total_time, t_build = 0.0, 0.0
+    n_total = sum(len(v) for v in by_obj.values())
+    bar = tqdm(total=n_total, desc=f"evaluate {cfg.method}", unit="query", disable=not progress,
+               dynamic_ncols=True)
+    try:
+        for oid in sorted(by_obj):
+            qs = by_obj[oid]
+            diameter = ds.diameter(oid)
+            diameters[oid] = diameter
+            mdl = ds.load_model(oid)
+            index = ModelIndex(model_points_for_metrics(mdl.vertices),
+                               backend="auto" if cfg.use_kernels else "torch")
+            proj_pts = model_points_for_metrics(mdl.vertices, 5000)
+            symmetric = oid in sym_ids
+            t0 = time.perf_counter()
+            views = ReferenceViews.from_bop(ref_ds, oid, cfg.ref_split)
+            if cfg.method == "sift":
+                kw = {"crop_size": cfg.crop_size, "seed": cfg.seed}
+                if cfg.reproj_px is not None:
+                    kw["reproj_px"] = cfg.reproj_px
+                if cfg.template_percent < 100:
+                    from ..pose import select_views_fps
+
+                    views = views.subset(select_views_fps(views.R, cfg.template_percent))
+                est = SiftEstimator(views, progress=progress and len(views) > 50, **kw)
+                n_pts = est.num_points
+            else:
+                want = {"weights_id": wid, "max_points": cfg.template_points, "view_percent": cfg.template_percent,
+                        "sampling": cfg.sampling, "crop_size": cfg.template_crop, "seed": cfg.seed}
+                tp = tdir / f"obj_{oid:06d}.safetensors"
+                tpl = None
+                if tp.is_file():
+                    try:
+                        tpl = Template.load(tp)
+                    except ValueError:
+                        tpl = None
+                    if tpl is not None and not (_template_ok(tpl, want)
+                                                and tpl.model_config.backbone == model.config.backbone):
+                        tpl = None
+                if tpl is None:
+                    tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
+                                         sampling=cfg.sampling, view_percent=cfg.template_percent,
+                                         crop_size=cfg.template_crop, seed=cfg.seed)
+                    tpl.save(tp)
+                ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed}
+                if cfg.reproj_px is not None:
+                    ecfg["reproj_px"] = cfg.reproj_px
+                est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)
+                n_pts = tpl.num_points
+            t_build += time.perf_counter() - t0
+            log(f"object {oid} {names.get(str(oid), '')}: {len(views)} reference views, {n_pts} points "
+                f"({time.perf_counter() - t0:.1f} s)")
+            errs: dict[str, list] = {"add": [], "proj": [], "rot": [], "trans": []}
+            n_viz = 0
+            for (sid, im, _, k) in qs:
+                rgb = ds.read_rgb(sid, im)
+                K, _ = ds.camera(sid, im)
+                _, R_gt, t_gt = ds.gts(sid, im)[k]
+                box = _box(ds, dets, sid, im, oid, k)
+                if box is None:
+                    from ..pose import PoseResult
+
+                    res = PoseResult(None, None, 0.0, 0, {}, {"total": 0.0}, "no detection of the object")
+                else:
+                    res = est.estimate(rgb, K, box)
+                total_time += res.timings.get("total", 0.0) / 1e3
+                e = pose_errors(index, symmetric, res.R, res.t, R_gt, t_gt, K, proj_pts)
+                e0 = pose_errors(index, symmetric, res.R_init, res.t_init, R_gt, t_gt, K, proj_pts) \
+                    if res.R_init is not None else e
+                for kk in errs:
+                    errs[kk].append(e[kk])
+                rec = {"scene_id": sid, "im_id": im, "obj_id": oid, "gt_idx": k, "score": res.score,
+                       "R": None if res.R is None else np.asarray(res.R).tolist(),
+                       "t": None if res.t is None else np.asarray(res.t).tolist(),
+                       "time": res.timings.get("total", 0.0) / 1e3, "n_matches": res.n_matches,
+                       "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
+                       "err_add": e["add"], "err_proj": e["proj"], "err_rot": e["rot"], "err_trans": e["trans"],
+                       "err_add_init": e0["add"], "err_trans_init": e0["trans"], "reason": res.reason,
+                       "diameter": diameter, "symmetric": symmetric, "timings": dict(res.timings)}
+                records.append(rec)
+                if cfg.viz_dir is not None and n_viz < cfg.viz_max and box is not None:
+                    cap = (f"obj {oid} scene {sid} im {im}: " + ("no pose: " + str(res.reason) if res.R is None else
+                           f"ADD{'-S' if symmetric else ''} {e['add']:.1f} mm = {e['add'] / diameter:.3f} d"))
+                    img = draw_estimate(rgb, K, res, R_gt, t_gt, mdl.vertices, mdl.faces, box, cap)
+                    rec["viz"] = str(save_png(Path(cfg.viz_dir) / f"obj{oid:06d}_s{sid:06d}_im{im:06d}.png", img))
+                    n_viz += 1
+                if on_query is not None:
+                    on_query(rec)
+                bar.update(1)
+            per_obj[oid] = {**rates(errs["add"], errs["proj"], errs["rot"], errs["trans"], diameter), "n": len(qs)}
+    finally:
+        bar.close()
+    summary = summary_dict(cfg.method, per_obj, total_time / max(1, len(records)))
+    report.write_summary(out / "summary.json", summary)
+    report.write_tables(out, summary, names, f"{cfg.method} on {ds.name} ({cfg.split})")
+    report.write_queries_csv(out / "queries.csv", records)
+    curves = report.write_curves(out / "curves.csv", records, diameters)
+    report.plot_curves(out, curves, names, cfg.method)
+    report.plot_rates(out, summary, names)
+    report.write_bop_results(out / f"{cfg.method}_{ds.name}-{cfg.split}.csv", records)
+    run = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
+           "dataset": str(root), "boxes": det_name, "weights_id": wid, "network_overrides": ov,
+           "network": None if model is None else model.config.to_dict(),
+           "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),
+           "failure_reasons": _top_reasons(records)}
+    (out / "run.json").write_text(json.dumps(run, indent=1, default=str) + "\n")
+    return summary
+
+
+def _top_reasons(records: Sequence[dict], n: int = 5) -> dict[str, int]:
+    c: dict[str, int] = {}
+    for r in records:
+        if r["reason"]:
+            key = r["reason"].split("(")[0].strip()
+            c[key] = c.get(key, 0) + 1
+    return dict(sorted(c.items(), key=lambda kv: -kv[1])[:n])

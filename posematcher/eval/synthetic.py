@@ -1,0 +1,183 @@
+"""Small one-shot benchmarks from any objects, in the BOP layout of ``posematcher make-benchmark`` (for the demo,
+the tests and quick experiments), and the demo's procedural object.
+
+``train`` = reference views on a Fibonacci sphere (black background, fixed light, centred), ``test`` = queries
+with a uniformly random rotation, random size, position, light and background (procedural backgrounds only, so
+nothing optional is needed), ``test_targets_bop19.json`` and a detections JSON of the visible boxes jittered by
+``jitter`` of their size (named in ``dataset_info.json``).
+
+Example:
+    >>> obj = textured_box()                                                               # doctest: +SKIP
+    >>> make_synthetic_benchmark([obj], "demo_data", n_refs=60, n_queries=10, size=(320, 240))   # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..data.bop import BopWriter, mask_bbox, write_detections, write_json
+from ..data.geometry import fibonacci_sphere, look_at, random_rotation
+from ..data.objects import ObjectModel
+from ..data.three_view import distance_for_span
+
+__all__ = ["textured_box", "make_synthetic_benchmark", "DETECTIONS_NAME"]
+
+DETECTIONS_NAME = "detections_gt-jitter.json"
+
+
+def textured_box(size_mm: tuple[float, float, float] = (120.0, 80.0, 50.0), seed: int = 7,
+                 name: str = "procedural/textured_box") -> ObjectModel:
+    """A box with a different procedural texture on each face (a UV atlas of fractal noise mixed with
+    patterns), so that it has no appearance symmetry: the demo's object.  Needs no optional package."""
+    from ..data.textures import procedural_texture
+
+    sx, sy, sz = (float(s) / 2 for s in size_mm)
+    # 6 faces x 4 corners (own normals, flat shading); counter-clockwise seen from outside
+    faces_def = [((1, 0, 0), [(sx, -sy, -sz), (sx, sy, -sz), (sx, sy, sz), (sx, -sy, sz)]),
+                 ((-1, 0, 0), [(-sx, sy, -sz), (-sx, -sy, -sz), (-sx, -sy, sz), (-sx, sy, sz)]),
+                 ((0, 1, 0), [(sx, sy, -sz), (-sx, sy, -sz), (-sx, sy, sz), (sx, sy, sz)]),
+                 ((0, -1, 0), [(-sx, -sy, -sz), (sx, -sy, -sz), (sx, -sy, sz), (-sx, -sy, sz)]),
+                 ((0, 0, 1), [(-sx, -sy, sz), (sx, -sy, sz), (sx, sy, sz), (-sx, sy, sz)]),
+                 ((0, 0, -1), [(-sx, sy, -sz), (sx, sy, -sz), (sx, -sy, -sz), (-sx, -sy, -sz)])]
+    rng = np.random.default_rng(seed)
+    T = 256
+    tiles = [_packaging_tile(rng, T, procedural_texture) for _ in range(6)]
+    atlas = np.concatenate([np.concatenate(tiles[:3], 1), np.concatenate(tiles[3:], 1)], 0)   # [2T, 3T, 3]
+    verts, norms, uvs, faces = [], [], [], []
+    corner_uv = np.array([(0.02, 0.02), (0.98, 0.02), (0.98, 0.98), (0.02, 0.98)])
+    for k, (n, quad) in enumerate(faces_def):
+        col, row = k % 3, k // 3
+        base = len(verts)
+        for c, p in enumerate(quad):
+            verts.append(p)
+            norms.append(n)
+            u = (col + corner_uv[c, 0]) / 3.0
+            v = 1.0 - (row + 1 - corner_uv[c, 1]) / 2.0          # OBJ convention: v up, row 0 = image top
+            uvs.append((u, v))
+        faces += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
+    return ObjectModel.from_arrays(name, np.array(verts), np.array(faces), uv=np.array(uvs), texture=atlas,
+                                   normals=np.array(norms, np.float64), source="procedural")
+
+
+def _packaging_tile(rng: np.random.Generator, size: int, procedural_texture) -> np.ndarray:
+    """A face texture with sharp, non-repeating detail (like printed packaging): fractal noise under random
+    filled shapes, lines and letters."""
+    import cv2
+
+    img = np.ascontiguousarray(procedural_texture(rng, size, kind="noise"))
+    for _ in range(int(rng.integers(25, 40))):
+        col = tuple(int(c) for c in rng.integers(0, 256, 3))
+        kind = int(rng.integers(0, 4))
+        x, y = (int(v) for v in rng.integers(0, size, 2))
+        r = int(rng.integers(size // 40, size // 8))
+        if kind == 0:
+            cv2.circle(img, (x, y), r, col, -1, cv2.LINE_AA)
+        elif kind == 1:
+            cv2.rectangle(img, (x, y), (x + r, y + int(rng.integers(r // 2 + 1, 2 * r + 2))), col, -1)
+        elif kind == 2:
+            x2, y2 = (int(v) for v in rng.integers(0, size, 2))
+            cv2.line(img, (x, y), (x2, y2), col, int(rng.integers(1, 5)), cv2.LINE_AA)
+        else:
+            txt = "".join(chr(int(c)) for c in rng.integers(65, 91, int(rng.integers(2, 5))))
+            cv2.putText(img, txt, (x, y), cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.5, 1.4)), col,
+                        int(rng.integers(1, 4)), cv2.LINE_AA)
+    return img
+
+
+def _place(diameter: float, K: np.ndarray, span_px: float, size: tuple[int, int], rng, margin: float) -> np.ndarray:
+    W, H = size
+    z = distance_for_span(diameter, 0.5 * (K[0, 0] + K[1, 1]), span_px)
+    r = margin * span_px
+    if rng is None:
+        u, v = K[0, 2], K[1, 2]
+    else:
+        u = rng.uniform(min(r, W / 2), max(W - r, W / 2))
+        v = rng.uniform(min(r, H / 2), max(H - r, H / 2))
+    return z * (np.linalg.inv(K) @ np.array([u, v, 1.0]))
+
+
+def make_synthetic_benchmark(objects: Sequence[ObjectModel], out: str | Path, *, n_refs: int = 60,
+                             n_queries: int = 10, size: tuple[int, int] = (320, 240), K: np.ndarray | None = None,
+                             ref_span_px: float | None = None, query_span_px: tuple[float, float] | None = None,
+                             jitter: float = 0.05, seed: int = 0, backgrounds: bool = True,
+                             obj_ids: Sequence[int] | None = None, progress: bool = False,
+                             overwrite: bool = False) -> dict:
+    """Writes a BOP one-shot benchmark of ``objects`` to ``out`` (see the module docstring); deterministic in
+    ``seed``.  Spans default to 75 % of the image height for references and 40-75 % for queries.  Returns a
+    summary (also in ``dataset_info.json``)."""
+    from tqdm import tqdm
+
+    from ..data.render import BackgroundSampler, Light, Renderer, random_light
+
+    out = Path(out)
+    if (out / "test").is_dir() and any((out / "test").iterdir()) and not overwrite:
+        raise ValueError(f"out: {out} already holds a benchmark; pass overwrite=True to rewrite it")
+    objects = list(objects)
+    if not objects:
+        raise ValueError("objects: expected at least one ObjectModel")
+    ids = list(range(1, len(objects) + 1)) if obj_ids is None else [int(i) for i in obj_ids]
+    W, H = int(size[0]), int(size[1])
+    if K is None:
+        f = 1.2 * W
+        K = np.array([[f, 0.0, (W - 1) / 2.0], [0.0, f, (H - 1) / 2.0], [0.0, 0.0, 1.0]])
+    ref_span = float(ref_span_px or 0.75 * H)
+    q_span = tuple(query_span_px or (0.4 * H, 0.75 * H))
+    renderer = Renderer(W, H)
+    bg = BackgroundSampler(())
+    t0 = time.perf_counter()
+    train = BopWriter(out, "train", rgb_ext=".png", depth_scale=0.1)
+    test = BopWriter(out, "test", rgb_ext=".png", depth_scale=0.1)
+    targets, dets = [], []
+    dirs = fibonacci_sphere(n_refs)
+    bar = tqdm(total=len(objects) * (n_refs + n_queries), desc="render", unit="img", disable=not progress,
+               dynamic_ncols=True)
+    try:
+        for obj, oid in zip(objects, ids):
+            train.write_models([obj], [oid])
+            for im_id, d in enumerate(dirs):
+                R, _ = look_at(d, 1.0)
+                t = _place(obj.diameter, K, ref_span, (W, H), None, 0.5)
+                r = renderer.render(obj, K, R, t, Light(), background=(0, 0, 0))
+                train.add_frame(oid, im_id, r.rgb, r.depth, K, [(oid, R, t, r.mask)])
+                bar.update(1)
+            train.end_scene()
+            rng = np.random.default_rng([seed, oid])
+            for im_id in range(n_queries):
+                R = random_rotation(rng)
+                t = _place(obj.diameter, K, rng.uniform(*q_span), (W, H), rng, 0.5)
+                light = random_light(rng)
+                back = bg.sample(rng, H, W) if backgrounds else (0, 0, 0)
+                r = renderer.render(obj, K, R, t, light, back)
+                test.add_frame(oid, im_id, r.rgb, r.depth, K, [(oid, R, t, r.mask)])
+                targets.append({"im_id": im_id, "inst_count": 1, "obj_id": oid, "scene_id": oid})
+                x, y, w, h = mask_bbox(r.mask)
+                if w > 0:
+                    x0, x1 = x + w * rng.uniform(-jitter, jitter), x + w + w * rng.uniform(-jitter, jitter)
+                    y0, y1 = y + h * rng.uniform(-jitter, jitter), y + h + h * rng.uniform(-jitter, jitter)
+                    x0, y0, x1, y1 = max(0.0, x0), max(0.0, y0), min(float(W), x1), min(float(H), y1)
+                    dets.append({"scene_id": oid, "image_id": im_id, "category_id": oid, "score": 1.0,
+                                 "bbox": [round(x0, 2), round(y0, 2), round(x1 - x0, 2), round(y1 - y0, 2)],
+                                 "time": 0.0})
+                bar.update(1)
+            test.end_scene()
+    finally:
+        bar.close()
+        train.close()
+        test.close()
+        renderer.release()
+    write_json(out / "test_targets_bop19.json", targets)
+    write_detections(out / DETECTIONS_NAME, dets)
+    summary = {"kind": "posematcher synthetic one-shot benchmark", "seed": seed,
+               "objects": {str(i): o.name for o, i in zip(objects, ids)}, "refs_per_object": n_refs,
+               "queries_per_object": n_queries, "size": [W, H], "detections": DETECTIONS_NAME, "bbox_jitter": jitter,
+               "seconds": round(time.perf_counter() - t0, 1)}
+    p = out / "dataset_info.json"
+    import json
+
+    cur = json.loads(p.read_text()) if p.is_file() else {}
+    cur.update(summary)
+    write_json(p, cur)
+    return summary

@@ -1,0 +1,283 @@
+"""One-shot pose estimation of a query image against an object :class:`~posematcher.pose.Template`.
+
+Pipeline of :meth:`PoseEstimator.estimate` (timings of each stage in ``PoseResult.timings``, milliseconds):
+
+1. ``crop``: box zoom-in (CDPN style, as in training): the square ``bbox`` (or the whole image) padded by
+   ``crop_pad`` is resized to ``crop_size`` (default 256); ``K`` is updated to the crop.
+2. ``model``: the network on the crop against the template: backbone, IO-Layers with pruning, coarse matches
+   (fine-refined when the model has the 2D fine matcher and ``refine`` is ``"2d"``).
+3. ``pnp``: EPnP RANSAC + Levenberg-Marquardt on the 2D-3D matches (:func:`~posematcher.pose.solve_pnp`).
+4. ``refine``: 3D refinement (:meth:`PoseMatcher.refine`, centroid offset + zoom) of the PnP pose.
+
+Fewer than 4 matches or a failed PnP give ``R = t = None`` and a ``reason``; never an exception (bad *inputs*,
+e.g. a wrong image shape, are ValueErrors).  The C++ kernels are used by default (``use_kernels=True``).
+
+Example:
+    >>> tpl = Template.load("obj1.safetensors")                                 # doctest: +SKIP
+    >>> est = PoseEstimator(tpl)                                                # doctest: +SKIP
+    >>> res = est.estimate(rgb, K, bbox=[x, y, w, h])                           # doctest: +SKIP
+    >>> res.R, res.t, res.score, res.n_matches, res.reason                      # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ..data.geometry import apply_affine, check_K
+from ..data.three_view import crop_view, dzi_box
+from .pnp import MIN_MATCHES, solve_pnp
+from .template import Template
+from .views import check_rgb
+
+__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "check_bbox", "zoom_crop"]
+
+REFINE_MODES = ("3d", "2d", "none")
+
+
+@dataclass(frozen=True, eq=False)
+class PoseResult:
+    """The outcome of one estimate.
+
+    Attributes:
+        R, t: object-to-camera rotation ``[3, 3]`` and translation ``[3]`` (mm), or None with ``reason``.
+        score: PnP inlier ratio in [0, 1] (0 without a pose).
+        n_matches: the network's 2D-3D matches.
+        matches: ``kpts2d [K, 2]`` (full-image pixels), ``pts3d [K, 3]`` (object frame, mm), ``conf [K]``,
+            ``inliers [K]`` bool, ``template_idx [K]`` (-1 where not a template point, e.g. SIFT).
+        timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``).
+        reason: None on success, else why there is no pose.
+        R_init, t_init: the pose before 3D refinement (equal to ``R, t`` when refinement is off).
+    """
+    R: np.ndarray | None
+    t: np.ndarray | None
+    score: float
+    n_matches: int
+    matches: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    reason: str | None = None
+    R_init: np.ndarray | None = None
+    t_init: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.R is not None
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Inference settings of :class:`PoseEstimator` (the network's own settings live in its config).
+
+    Attributes:
+        crop_size: side of the square query crop (multiple of 8; training used 256 for the paper model).
+        crop_pad: the crop is the box's longer side x this (training's dynamic zoom-in used 1.5).
+        reproj_px: PnP RANSAC inlier threshold, crop pixels (a coarse cell is 8 px).
+        ransac_iters, ransac_confidence: RANSAC settings.
+        refine: ``"3d"`` (PnP then 3D refinement, the paper's best), ``"2d"`` (PnP on the 2D fine matcher's
+            keypoints; the model needs ``fine.enabled``), ``"none"`` (PnP on the coarse matches).
+        seed: OpenCV RNG seed for RANSAC.
+    """
+    crop_size: int = 256
+    crop_pad: float = 1.5
+    reproj_px: float = 8.0
+    ransac_iters: int = 1000
+    ransac_confidence: float = 0.999
+    refine: str = "3d"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
+                or self.crop_size % 8:
+            raise ValueError(f"crop_size: expected a positive multiple of 8, got {self.crop_size!r}")
+        if not self.crop_pad > 0:
+            raise ValueError(f"crop_pad: expected > 0, got {self.crop_pad!r}")
+        if not self.reproj_px > 0:
+            raise ValueError(f"reproj_px: expected > 0 pixels, got {self.reproj_px!r}")
+        if isinstance(self.ransac_iters, bool) or not isinstance(self.ransac_iters, int) or self.ransac_iters < 1:
+            raise ValueError(f"ransac_iters: expected an int >= 1, got {self.ransac_iters!r}")
+        if not 0 < self.ransac_confidence < 1:
+            raise ValueError(f"ransac_confidence: expected a value in (0, 1), got {self.ransac_confidence!r}")
+        if self.refine not in REFINE_MODES:
+            raise ValueError(f"refine: expected one of {REFINE_MODES}, got {self.refine!r}")
+
+
+def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
+    """A BOP box ``[x, y, w, h]`` (pixels; w, h > 0), or the whole image for None."""
+    H, W = image_hw
+    if bbox is None:
+        return 0.0, 0.0, float(W), float(H)
+    try:
+        b = np.asarray(bbox, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise TypeError(f"bbox: expected [x, y, w, h] numbers, got {bbox!r}") from None
+    if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= 0 or b[3] <= 0:
+        raise ValueError(f"bbox: expected [x, y, w, h] with w, h > 0 (BOP convention, pixels), got {bbox!r}")
+    return float(b[0]), float(b[1]), float(b[2]), float(b[3])
+
+
+def zoom_crop(rgb: np.ndarray, K: np.ndarray, bbox, size: int, pad: float):
+    """Box zoom-in: ``(crop uint8 [size, size, 3], K_crop [3, 3], A [2, 3] image -> crop pixels)``."""
+    box = dzi_box(check_bbox(bbox, rgb.shape[:2]), (size, size), None, pad=pad)
+    return crop_view(rgb, K, box, (size, size))
+
+
+def _failure(reason: str, n: int, matches: dict, timings: dict) -> PoseResult:
+    return PoseResult(None, None, 0.0, n, matches, timings, reason)
+
+
+class PoseEstimator:
+    """Estimates an object's pose in query images from its :class:`Template`.
+
+    Args:
+        template: the object's template (a :class:`Template` or a path to its file).
+        weights: the network's weights (:mod:`posematcher.pose.weights`: None = the shipped weights, else a
+            seeded random initialisation with a notice; ``"random"``; a safetensors path).  Must be the
+            weights the template was built with (ValueError otherwise).
+        use_kernels: the C++ kernel path (default) or the pure-torch references.
+        model: an already built :class:`PoseMatcher` (skips ``weights``; its backbone must match the template's).
+        config: an :class:`EstimatorConfig` (or pass its fields as keywords, e.g. ``crop_size=192``).
+        overrides: network config changes on top of the template's, e.g. ``{"transformer": {"prune_keep":
+            (0.3, 0.3)}}`` (pruning ablation) or ``{"fine": {"enabled": True}}`` (2D refinement).
+    """
+
+    def __init__(self, template: Template | str | Path, weights: str | Path | None = None, use_kernels: bool = True,
+                 *, model=None, config: EstimatorConfig | None = None,
+                 overrides: Mapping[str, Mapping[str, Any]] | None = None, **config_kw) -> None:
+        from ..model import PoseMatcher
+        from .weights import apply_overrides, load_model
+
+        if isinstance(template, (str, Path)):
+            template = Template.load(template)
+        if not isinstance(template, Template):
+            raise TypeError(f"template: expected a Template or a path to one, got {type(template).__name__}")
+        if config is None:
+            config = EstimatorConfig(**config_kw)
+        elif config_kw:
+            import dataclasses
+
+            config = dataclasses.replace(config, **config_kw)
+        self.template = template
+        self.config = config
+        tcfg = template.model_config
+        if model is None:
+            cfg = apply_overrides(tcfg, overrides)
+            model, wid = load_model(weights, use_kernels=use_kernels, config=cfg)
+            if template.weights_id and wid != template.weights_id:
+                raise ValueError(f"weights: the template was built with weights {template.weights_id!r}, but this "
+                                 f"estimator loads {wid!r}; rebuild the template with the same weights")
+            self.weights_id = wid
+        else:
+            if not isinstance(model, PoseMatcher):
+                raise TypeError(f"model: expected a PoseMatcher, got {type(model).__name__}")
+            if overrides:
+                raise ValueError("overrides: give either a model or overrides, not both")
+            model.use_kernels = bool(use_kernels)
+            self.weights_id = "unnamed"
+        if model.config.backbone != tcfg.backbone:
+            raise ValueError(f"model: its backbone {model.config.backbone} differs from the template's {tcfg.backbone}; "
+                             f"the template's features come from another network")
+        if config.refine == "2d" and model.fine_matcher is None:
+            raise ValueError("refine: '2d' needs the 2D fine matcher (network config fine.enabled = True, e.g. "
+                             "overrides={'fine': {'enabled': True}}; trained weights must have it)")
+        if config.refine == "3d" and model.refiner is None:
+            raise ValueError("refine: '3d' needs the 3D refiner (network config refiner.enabled = True)")
+        self.model = model.eval()
+        self._obj = template.to_batch()
+
+    @property
+    def use_kernels(self) -> bool:
+        return self.model.use_kernels
+
+    # ---- the pipeline ------------------------------------------------------------------------------------
+    def estimate(self, image, K, bbox=None) -> PoseResult:
+        """Pose of the template's object in ``image`` (RGB uint8 ``[H, W, 3]``, float in [0, 1], or a torch
+        ``[3, H, W]`` tensor) with intrinsics ``K [3, 3]`` inside ``bbox = [x, y, w, h]`` (None: whole image)."""
+        t_all = time.perf_counter()
+        rgb = check_rgb(image)
+        K = check_K(K)
+        cfg = self.config
+        tm: dict[str, float] = {}
+        t0 = time.perf_counter()
+        crop, Kc, A = zoom_crop(rgb, K, bbox, cfg.crop_size, cfg.crop_pad)
+        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+        tm["crop"] = (time.perf_counter() - t0) * 1e3
+
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            pred = self.model({"image": x, **self._obj})
+        use_fine = cfg.refine == "2d"
+        kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
+        pts = pred["match_pts3d"].float().numpy().astype(np.float64)
+        conf = pred["match_conf"].float().numpy().astype(np.float64)
+        tidx = pred["match_idx_o"].numpy()
+        tm["model"] = (time.perf_counter() - t0) * 1e3
+        res = self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
+        res.timings["total"] = (time.perf_counter() - t_all) * 1e3
+        return res
+
+    def pose_from_matches(self, kpts2d_crop, pts3d, conf, K_crop, A=None, template_idx=None) -> PoseResult:
+        """The PnP + result stage on given 2D-3D matches (crop pixels, ``K_crop``; ``A`` maps image pixels to
+        the crop, identity by default): what :meth:`estimate` runs after the network (without 3D refinement)."""
+        kp = np.asarray(kpts2d_crop, np.float64).reshape(-1, 2)
+        X = np.asarray(pts3d, np.float64).reshape(-1, 3)
+        c = np.asarray(conf, np.float64).reshape(-1)
+        if not (len(kp) == len(X) == len(c)):
+            raise ValueError(f"kpts2d_crop, pts3d, conf: expected the same N, got {len(kp)}, {len(X)}, {len(c)}")
+        A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if A is None else np.asarray(A, np.float64)
+        tidx = np.full(len(kp), -1, np.int64) if template_idx is None else np.asarray(template_idx, np.int64)
+        tm: dict[str, float] = {}
+        t0 = time.perf_counter()
+        res = self._pose(kp, X, c, check_K(K_crop, "K_crop"), A, tidx, tm, None)
+        res.timings["total"] = (time.perf_counter() - t0) * 1e3
+        return res
+
+    def _pose(self, kp, pts, conf, Kc, A, tidx, tm, pred) -> PoseResult:
+        cfg = self.config
+        import cv2
+
+        Ai = cv2.invertAffineTransform(np.asarray(A, np.float64))
+        n = len(kp)
+        matches = {"kpts2d": apply_affine(Ai, kp) if n else np.zeros((0, 2)), "pts3d": pts, "conf": conf,
+                   "inliers": np.zeros(n, bool), "template_idx": tidx}
+        if n < MIN_MATCHES:
+            tm.setdefault("pnp", 0.0)
+            tm.setdefault("refine", 0.0)
+            return _failure(f"only {n} matches (PnP needs >= {MIN_MATCHES})", n, matches, tm)
+        t0 = time.perf_counter()
+        p = solve_pnp(kp, pts, Kc, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed)
+        tm["pnp"] = (time.perf_counter() - t0) * 1e3
+        matches["inliers"] = p.inliers
+        if not p.ok:
+            tm["refine"] = 0.0
+            return _failure(p.reason, n, matches, tm)
+        R, t = p.R, p.t
+        t0 = time.perf_counter()
+        if pred is not None:
+            with torch.inference_mode():
+                r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(R).float()[None],
+                                      torch.from_numpy(t).float()[None])
+            t_ref = r["t_refined"][0].double().numpy()
+            if np.isfinite(t_ref).all() and t_ref[2] > 0:
+                t = t_ref
+        tm["refine"] = (time.perf_counter() - t0) * 1e3
+        score = float(p.inliers.sum()) / float(n)
+        return PoseResult(R, t, score, n, matches, tm, None, p.R, p.t)
+
+    def estimate_batch(self, queries: Iterable[Mapping[str, Any] | Sequence], progress: bool = True,
+                       desc: str = "estimate") -> list[PoseResult]:
+        """:meth:`estimate` over ``queries`` (dicts ``{"image", "K", "bbox"?}`` or tuples ``(image, K[, bbox])``)
+        with a progress bar."""
+        from tqdm import tqdm
+
+        qs = list(queries)
+        out = []
+        for q in tqdm(qs, desc=desc, unit="query", disable=not progress, dynamic_ncols=True):
+            if isinstance(q, Mapping):
+                out.append(self.estimate(q["image"], q["K"], q.get("bbox")))
+            else:
+                out.append(self.estimate(*q))
+        return out
