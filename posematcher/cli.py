@@ -143,7 +143,7 @@ def _overrides(args) -> dict:
 
 
 def _threads(args) -> None:
-    if getattr(args, "threads", None):
+    if getattr(args, "threads", None) is not None:
         if args.threads < 1:
             raise ValueError(f"--threads: expected >= 1, got {args.threads}")
         import torch
@@ -428,7 +428,8 @@ def add_bench(sub) -> None:
     p.set_defaults(func=_run_bench)
 
 
-def _run_bench(args) -> int:
+def _bench_main():
+    """``bench/run_all.py``'s ``main`` (from the source checkout this package lives in)."""
     import importlib.util
 
     path = Path(__file__).resolve().parent.parent / "bench" / "run_all.py"
@@ -437,10 +438,14 @@ def _run_bench(args) -> int:
     spec = importlib.util.spec_from_file_location("posematcher_bench_run_all", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod.main
+
+
+def _run_bench(args) -> int:
     rest = list(args.args)
     if rest[:1] == ["--"]:
         rest = rest[1:]
-    return int(mod.main(rest) or 0)
+    return int(_bench_main()(rest) or 0)
 
 
 SUBCOMMANDS: list[Callable] = [add_demo, add_render, add_make_benchmark, add_train, add_build_template,

@@ -145,3 +145,47 @@ def model_batch(B: int = 2, H: int = 64, W: int = 64, T: int = 2, Mt: int = 32, 
     batch.update(R=R, t=t, gt_match=gt_match, gt_kpts=uv, gt_visible=vis, R_init=R.clone(), t_init=t_init,
                  diameter=torch.full((B,), 100.0 * 3 ** 0.5), obj_id=torch.arange(B))
     return batch
+
+
+# ---- pipeline (tests/pipeline, tests/eval, bench/bm_pipeline.py) ---------------------------------------------
+
+def tiny_pose_model(seed: int = 0, **parts):
+    """A seeded tiny PoseMatcher in eval mode (``tiny_model_config(**parts)``; refiner on, fine matcher on)."""
+    from posematcher.model import build_model
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build_model(tiny_model_config(**parts)).eval()
+
+
+def plane_views(n: int = 6, H: int = 96, W: int = 128, seed: int = 0, depth_mm: float = 500.0):
+    """``n`` posed views of a textured plane patch without rendering: random RGB, an elliptic mask, a constant
+    depth ``depth_mm`` (so back-projection is exact), poses rotating about the optical axis and tilting; a
+    :class:`posematcher.pose.ReferenceViews` with obj_id 1, diameter 100 mm."""
+    from posematcher.data.geometry import axis_angle
+    from posematcher.pose import ReferenceViews, View
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[150.0, 0.0, (W - 1) / 2], [0.0, 150.0, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    yy, xx = np.mgrid[0:H, 0:W]
+    views = []
+    for i in range(n):
+        R = axis_angle(np.array([0.0, 0.0, 1.0]), 2 * math.pi * i / n) @ axis_angle(np.array([1.0, 0.0, 0.0]),
+                                                                                      0.3 * (i % 3))
+        t = np.array([0.0, 0.0, depth_mm])
+        rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        cx, cy = W / 2 + rng.uniform(-8, 8), H / 2 + rng.uniform(-8, 8)
+        mask = ((xx - cx) / (0.3 * W)) ** 2 + ((yy - cy) / (0.3 * H)) ** 2 < 1.0
+        depth = np.where(mask, depth_mm, 0.0).astype(np.float32)
+        views.append(View(rgb, mask, depth, K, R, t, i))
+    return ReferenceViews.from_list(views, obj_id=1, diameter=100.0, name="test/plane")
+
+
+def textured_benchmark(out, n_refs: int = 30, n_queries: int = 6, size=(320, 240), seed: int = 1):
+    """The tiny two-object BOP benchmark of the pipeline tests (needs EGL): two procedurally textured boxes,
+    queries spanning 150-200 px (easy for SIFT).  Returns the summary of ``make_synthetic_benchmark``."""
+    from posematcher.eval.synthetic import make_synthetic_benchmark, textured_box
+
+    objs = [textured_box(), textured_box((90.0, 70.0, 60.0), seed=3, name="procedural/box2")]
+    return make_synthetic_benchmark(objs, out, n_refs=n_refs, n_queries=n_queries, size=size,
+                                    query_span_px=(150.0, 200.0), seed=seed)

@@ -63,7 +63,7 @@ class TestRenderCommand:
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 0 and "test_targets_bop19" in p.stdout
         names = [f.__name__ for f in cli.SUBCOMMANDS]
-        assert names == ["add_render", "add_make_benchmark"]
+        assert {"add_render", "add_make_benchmark"} <= set(names)
 
 
 class TestBenchmark:

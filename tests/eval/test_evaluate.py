@@ -1,0 +1,99 @@
+"""``posematcher evaluate`` end to end on a tiny rendered BOP benchmark (two textured boxes)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from posematcher import cli
+from posematcher.eval import EvalConfig, evaluate, validate_summary
+from posematcher.eval.report import read_bop_results
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def sift_run(tiny_bop, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sift")
+    rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(out), "--viz",
+                   str(out / "viz"), "--viz-max", "2", "--no-progress"])
+    assert rc == 0
+    return out
+
+
+class TestSift:
+    def test_high_add_rate_on_a_textured_object(self, sift_run):
+        s = json.loads((sift_run / "summary.json").read_text())
+        validate_summary(s)
+        assert s["method"] == "sift" and s["n_queries"] == 12 and set(s["objects"]) == {"1", "2"}
+        assert s["objects"]["1"]["add_s_01d"] >= 0.8 and s["mean"]["add_s_01d"] >= 0.6
+        assert s["objects"]["1"]["proj_5px"] >= 0.6 and 0 < s["seconds_per_query"] < 10
+
+    def test_outputs(self, sift_run, tiny_bop):
+        for f in ("results.md", "results.csv", "queries.csv", "curves.csv", "run.json"):
+            assert (sift_run / f).is_file(), f
+        for f in ("accuracy_curves.png", "rates.png"):
+            assert (sift_run / f).read_bytes()[:8] == PNG
+        md = (sift_run / "results.md").read_text()
+        assert "| **mean** |" in md and "ADD(-S)@0.1d" in md and "procedural/box2" in md
+        rows = (sift_run / "results.csv").read_text().splitlines()
+        assert rows[0] == "obj_id,object,n,add_s_01d,proj_5px,cm5deg5" and rows[-1].startswith("mean,")
+        bop = read_bop_results(sift_run / f"sift_{tiny_bop.name}-test.csv")
+        q = (sift_run / "queries.csv").read_text().splitlines()
+        n_pose = sum(1 for line in q[1:] if line.split(",")[6] != "nan")
+        assert len(bop) == n_pose > 0 and all(abs(np.linalg.det(r["R"]) - 1) < 1e-6 for r in bop)
+        curves = (sift_run / "curves.csv").read_text().splitlines()
+        assert curves[0] == "obj_id,curve,threshold,accuracy" and len(curves) == 1 + 2 * 3 * 51
+        viz = sorted((sift_run / "viz").glob("*.png"))
+        assert len(viz) == 4 and all(p.read_bytes()[:8] == PNG for p in viz)
+        run = json.loads((sift_run / "run.json").read_text())
+        assert run["boxes"] == "detections_gt-jitter.json" and run["config"]["method"] == "sift"
+
+    def test_gt_boxes_and_object_subset(self, tiny_bop, tmp_path):
+        s = evaluate(tiny_bop, tmp_path, EvalConfig(method="sift", objects="procedural/box2", detections="gt",
+                                                   max_queries=2), progress=False)
+        assert list(s["objects"]) == ["2"] and s["n_queries"] == 2
+
+
+class TestPoseMatcher:
+    def test_runs_end_to_end_with_ablation_flags(self, tiny_bop, tiny_weights, tmp_path):
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
+                         template_points=256, template_percent=50, prune=30, crop_size=64, template_crop=64)
+        s = evaluate(tiny_bop, tmp_path, cfg, progress=False)
+        validate_summary(s)
+        assert s["n_queries"] == 2 and s["method"] == "posematcher"
+        run = json.loads((tmp_path / "run.json").read_text())
+        assert run["network_overrides"] == {"transformer": {"prune_keep": [0.7, 0.7]}}
+        assert run["network"]["transformer"]["prune_keep"] == [0.7, 0.7] and run["weights_id"].startswith("sha256:")
+        from posematcher.pose import Template
+
+        tpl = Template.load(tmp_path / "templates" / "obj_000001.safetensors")
+        assert tpl.num_points == 256 and tpl.num_views == 15 and tpl.meta["view_percent"] == 50.0
+        # a second run reuses the cached template (same settings), a different budget rebuilds it
+        mtime = (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns
+        evaluate(tiny_bop, tmp_path, cfg, progress=False)
+        assert (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns == mtime
+        import dataclasses
+
+        evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template_points=128), progress=False)
+        assert Template.load(tmp_path / "templates" / "obj_000001.safetensors").num_points == 128
+
+    def test_architecture_flags_need_matching_weights(self, tiny_bop, tiny_weights, tmp_path):
+        for kw in ({"grayscale": True}, {"layer": "onepose"}):
+            with pytest.raises(ValueError, match="trained that way"):
+                evaluate(tiny_bop, tmp_path, EvalConfig(weights=str(tiny_weights), objects=(1,), **kw),
+                         progress=False)
+
+
+class TestErrors:
+    @pytest.mark.parametrize("extra,msg", [(["--objects", "99"], "unknown object id 99"),
+                                           (["--objects", "banana"], "neither an object id"),
+                                           (["--split", "val"], "no split"),
+                                           (["--prune", "120"], "prune"),
+                                           (["--detections", "missing.json"], "missing")])
+    def test_one_line_exit_2(self, tiny_bop, tmp_path, capsys, extra, msg):
+        rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(tmp_path),
+                       "--no-progress", *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err and msg in err, err

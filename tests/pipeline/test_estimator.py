@@ -1,0 +1,238 @@
+"""PoseEstimator: the PnP + result path on injected matches, reasons instead of exceptions, weights handling."""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from posematcher.data.geometry import rotation_angle_deg
+from posematcher.pose import EstimatorConfig, PoseEstimator, PoseResult, Template, build_template, zoom_crop
+from posematcher.pose import weights as W
+from tests.factories import plane_views, random_rotations, tiny_pose_model, tiny_model_config
+
+K = np.array([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_pose_model()
+
+
+@pytest.fixture(scope="module")
+def template(model):
+    return build_template(plane_views(4), model=model, weights_id="test:tiny", max_points=200, crop_size=64)
+
+
+class _Planted(torch.nn.Module):
+    """Stands in for the network: returns fixed 2D-3D matches (crop pixels)."""
+
+    def __init__(self, kp, X):
+        super().__init__()
+        self.kp, self.X = torch.as_tensor(kp, dtype=torch.float32), torch.as_tensor(X, dtype=torch.float32)
+
+    def forward(self, data):
+        n = len(self.kp)
+        return {"match_kpts2d": self.kp, "match_kpts2d_c": self.kp, "match_pts3d": self.X,
+                "match_conf": torch.ones(n), "match_idx_o": torch.arange(n)}
+
+
+def _object_and_pose(seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-40, 40, (50, 3))
+    R = random_rotations(1, seed)[0]
+    t = np.array([15.0, -10.0, 700.0])
+    return X, R, t
+
+
+class TestInjectedMatches:
+    def test_estimate_recovers_the_pose_through_the_crop(self, model, template):
+        """Exact matches in the zoomed crop: the crop's K is consistent, PnP recovers the image pose."""
+        X, R, t = _object_and_pose()
+        uv = (X @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        x0, y0 = uv.min(0)
+        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
+        est = PoseEstimator(template, model=model, crop_size=64, refine="none")
+        image = np.zeros((240, 320, 3), np.uint8)
+        _, Kc, A = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+        kc = (X @ R.T + t) @ Kc.T
+        est.model = _Planted(kc[:, :2] / kc[:, 2:], X)
+        res = est.estimate(image, K, bbox)
+        assert isinstance(res, PoseResult) and res.ok and res.reason is None
+        assert rotation_angle_deg(res.R, R) < 0.05 and np.abs(res.t - t).max() < 1.0
+        assert res.n_matches == 50 and res.score == pytest.approx(1.0) and res.matches["inliers"].all()
+        assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # matches are reported in image pixels
+        assert set(res.timings) >= {"crop", "model", "pnp", "refine", "total"}
+
+    def test_pose_from_matches(self, model, template):
+        X, R, t = _object_and_pose(1)
+        uv = (X @ R.T + t) @ K.T
+        est = PoseEstimator(template, model=model, refine="none")
+        res = est.pose_from_matches(uv[:, :2] / uv[:, 2:], X, np.ones(len(X)), K)
+        assert res.ok and rotation_angle_deg(res.R, R) < 1e-3 and np.abs(res.t - t).max() < 1e-2
+        assert res.R_init is not None and np.allclose(res.R_init, res.R)
+
+    def test_fewer_than_four_matches_is_a_reason(self, model, template):
+        X, R, t = _object_and_pose()
+        uv = (X[:3] @ R.T + t) @ K.T
+        res = PoseEstimator(template, model=model).pose_from_matches(uv[:, :2] / uv[:, 2:], X[:3], np.ones(3), K)
+        assert not res.ok and res.R is None and res.t is None and "only 3 matches" in res.reason
+        assert res.score == 0.0 and res.n_matches == 3
+
+
+class TestRealNetwork:
+    def test_blank_image_never_raises(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64)
+        for img in (np.zeros((120, 160, 3), np.uint8), np.full((120, 160, 3), 255, np.uint8)):
+            res = est.estimate(img, K, None)
+            assert isinstance(res, PoseResult)
+            assert (res.R is None) == (res.reason is not None) and (res.R is None) == (res.t is None)
+            if res.R is not None:
+                assert res.R.shape == (3, 3) and res.t.shape == (3,) and np.isfinite(res.t).all()
+
+    def test_no_match_gives_a_reason(self, template):
+        # threshold 1: no dual-softmax confidence reaches it, so there is no match
+        strict = tiny_pose_model(coarse={"threshold": 1.0})
+        res = PoseEstimator(template, model=strict, crop_size=64).estimate(np.zeros((64, 64, 3), np.uint8), K)
+        assert not res.ok and res.n_matches == 0 and "only 0 matches (PnP needs >= 4)" == res.reason
+
+    def test_3d_refinement_runs_after_pnp(self, model, template, monkeypatch):
+        """Real network forward + refine, with planted matches and PnP pose: the refiner moves t (not R) and
+        R_init / t_init keep the PnP pose."""
+        est = PoseEstimator(template, model=model, crop_size=64, refine="3d")
+        X, R, t = _object_and_pose()
+        from posematcher.pose import estimator as E
+
+        class Wrapped(torch.nn.Module):
+            def __init__(self, net):
+                super().__init__()
+                self.net = net
+
+            def forward(self, data):
+                pred = dict(self.net(data))
+                n = 20
+                pred.update(match_batch=torch.zeros(n, dtype=torch.long), match_idx_o=torch.arange(n),
+                            match_conf=torch.linspace(1, 0.5, n), match_kpts2d_c=torch.rand(n, 2) * 64,
+                            match_pts3d=torch.from_numpy(X[:n]).float())
+                return pred
+
+            def refine(self, *a):
+                return self.net.refine(*a)
+
+        est.model = Wrapped(model)
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
+        res = est.estimate(np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8), K)
+        assert res.ok and res.n_matches == 20
+        assert np.allclose(res.R, R) and np.allclose(res.t_init, t) and np.allclose(res.R_init, R)
+        assert not np.allclose(res.t, t) and np.isfinite(res.t).all() and res.timings["refine"] > 0
+
+
+def _fixed(R, t, n):
+    from posematcher.pose.pnp import PnPResult
+
+    return PnPResult(R, t, np.ones(n, bool), None)
+
+
+class TestInputs:
+    @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
+                                       np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
+    def test_bad_image(self, model, template, image):
+        with pytest.raises((ValueError, TypeError), match="image"):
+            PoseEstimator(template, model=model).estimate(image, K)
+
+    @pytest.mark.parametrize("bbox", [[0, 0, 0, 10], [1, 2, 3], [0, 0, -5, 5], "box"])
+    def test_bad_bbox(self, model, template, bbox):
+        with pytest.raises((ValueError, TypeError), match="bbox"):
+            PoseEstimator(template, model=model).estimate(np.zeros((64, 64, 3), np.uint8), K, bbox)
+
+    def test_bad_K(self, model, template):
+        with pytest.raises(ValueError, match="K"):
+            PoseEstimator(template, model=model).estimate(np.zeros((64, 64, 3), np.uint8), np.eye(2))
+
+    def test_accepts_float_and_tensor_images(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64)
+        a = est.estimate(np.zeros((64, 64, 3), np.float32), K)
+        b = est.estimate(torch.zeros(3, 64, 64), K)
+        assert a.n_matches == b.n_matches
+
+    @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0}])
+    def test_bad_config(self, kw):
+        with pytest.raises(ValueError):
+            EstimatorConfig(**kw)
+
+    def test_2d_refinement_needs_the_fine_matcher(self, template):
+        no_fine = tiny_pose_model(fine={"enabled": False})
+        with pytest.raises(ValueError, match="fine matcher"):
+            PoseEstimator(template, model=no_fine, refine="2d")
+        assert PoseEstimator(template, model=tiny_pose_model(), refine="2d").config.refine == "2d"
+
+    def test_backbone_must_match_the_template(self, template):
+        other = tiny_pose_model(backbone={"block_dims": (8, 16, 24)})
+        with pytest.raises(ValueError, match="backbone"):
+            PoseEstimator(template, model=other)
+
+
+class TestWeights:
+    def test_random_initialisation_is_seeded(self):
+        a, ida = W.load_model("random", config=tiny_model_config())
+        b, idb = W.load_model("random", config=tiny_model_config())
+        assert ida == idb == "random:tiny:0"
+        assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+        state = torch.random.get_rng_state()
+        W.load_model("random", config=tiny_model_config(), seed=3)
+        assert torch.equal(state, torch.random.get_rng_state())        # the global RNG is untouched
+
+    def test_default_path_absent_gives_a_notice(self, monkeypatch, tmp_path):
+        monkeypatch.setattr(W, "DEFAULT_WEIGHTS", tmp_path / "none.safetensors")
+        with pytest.warns(UserWarning, match="no trained weights"):
+            assert W.resolve_weights(None) is None
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert W.resolve_weights("random") is None
+
+    def test_default_path_present_is_loaded(self, monkeypatch, tmp_path, model):
+        p = tmp_path / "cpu_small.safetensors"
+        model.save_weights(p)
+        monkeypatch.setattr(W, "DEFAULT_WEIGHTS", p)
+        m, wid = W.load_model(None)
+        assert wid.startswith("sha256:") and m.config == model.config
+        assert all(torch.equal(x, y) for x, y in zip(m.state_dict().values(), model.state_dict().values()))
+
+    def test_weights_file_and_template_must_agree(self, tmp_path, model):
+        p = tmp_path / "w.safetensors"
+        model.save_weights(p)
+        tpl = build_template(plane_views(2), weights=p, max_points=50, crop_size=64)
+        assert tpl.weights_id == W.weights_id(p)
+        est = PoseEstimator(tpl, weights=p, crop_size=64)           # same weights: fine
+        assert all(torch.equal(x, y) for x, y in zip(est.model.state_dict().values(), model.state_dict().values()))
+        with pytest.raises(ValueError, match="rebuild the template"):
+            PoseEstimator(tpl, weights="random")
+        # inference-only changes load into the same weights; architecture changes need other weights
+        est = PoseEstimator(tpl, weights=p, overrides={"transformer": {"prune_keep": (0.3, 0.3)}})
+        assert est.model.config.transformer.prune_keep == (0.3, 0.3)
+        with pytest.raises(ValueError, match="trained that way"):
+            PoseEstimator(tpl, weights=p, overrides={"backbone": {"grayscale": True}})
+
+    @pytest.mark.parametrize("weights,match", [("missing.safetensors", "no such file"), (3, "expected None")])
+    def test_bad_weights(self, weights, match):
+        with pytest.raises((ValueError, TypeError), match=match):
+            W.resolve_weights(weights)
+
+    def test_overrides_are_validated(self):
+        cfg = tiny_model_config()
+        with pytest.raises(ValueError, match="unknown config part"):
+            W.apply_overrides(cfg, {"nope": {}})
+        with pytest.raises(ValueError, match="unknown fields"):
+            W.apply_overrides(cfg, {"coarse": {"nope": 1}})
+        new = W.apply_overrides(cfg, {"coarse": {"threshold": 0.5}})
+        assert new.coarse.threshold == 0.5 and cfg.coarse.threshold == 0.0 and dataclasses.is_dataclass(new)
+
+    def test_template_path_is_accepted(self, tmp_path, model, template):
+        p = template.save(tmp_path / "t.safetensors")
+        assert PoseEstimator(p, model=model).template.num_points == template.num_points
+        with pytest.raises(TypeError, match="template"):
+            PoseEstimator(42, model=model)
+        assert isinstance(Template.load(p), Template)

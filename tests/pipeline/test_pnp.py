@@ -1,0 +1,84 @@
+"""PnP RANSAC: exact recovery, outliers, planar scenes, and failures as reasons."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posematcher.data.geometry import rotation_angle_deg
+from posematcher.pose import solve_pnp
+from tests.factories import random_rotations
+
+K = np.array([[500.0, 0.0, 128.0], [0.0, 500.0, 128.0], [0.0, 0.0, 1.0]])
+
+
+def _scene(n=40, seed=0, planar=False):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-50, 50, (n, 3))
+    if planar:
+        X[:, 2] = 0.0
+    R = random_rotations(1, seed)[0]
+    t = np.array([10.0, -5.0, 600.0])
+    uv = (X @ R.T + t) @ K.T
+    return X, uv[:, :2] / uv[:, 2:], R, t
+
+
+class TestRecovery:
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_exact_correspondences(self, seed):
+        X, uv, R, t = _scene(seed=seed)
+        r = solve_pnp(uv, X, K)
+        assert r.ok and r.reason is None and r.inliers.all()
+        assert rotation_angle_deg(r.R, R) < 1e-4 and np.abs(r.t - t).max() < 1e-3
+
+    def test_outliers_are_rejected(self):
+        X, uv, R, t = _scene(n=60, seed=3)
+        rng = np.random.default_rng(0)
+        bad = rng.choice(60, 18, replace=False)              # 30 % gross outliers
+        uv = uv.copy()
+        uv[bad] += rng.uniform(30, 80, (18, 2)) * rng.choice([-1, 1], (18, 2))
+        r = solve_pnp(uv, X, K, reproj_px=2.0)
+        assert r.ok and rotation_angle_deg(r.R, R) < 1e-3 and np.abs(r.t - t).max() < 1e-2
+        assert not r.inliers[bad].any() and r.inliers.sum() == 42
+
+    def test_planar_points(self):
+        X, uv, R, t = _scene(seed=4, planar=True)
+        r = solve_pnp(uv + np.random.default_rng(1).normal(0, 0.3, uv.shape), X, K, reproj_px=2.0)
+        assert r.ok and rotation_angle_deg(r.R, R) < 2.0 and np.abs(r.t - t).max() < 10.0
+
+    def test_non_finite_matches_are_ignored(self):
+        X, uv, R, t = _scene(seed=5)
+        uv = uv.copy()
+        uv[:3] = np.nan
+        r = solve_pnp(uv, X, K)
+        assert r.ok and not r.inliers[:3].any() and r.inliers[3:].all()
+
+
+class TestFailures:
+    def test_too_few_matches(self):
+        X, uv, _, _ = _scene(n=3)
+        r = solve_pnp(uv, X, K)
+        assert not r.ok and r.R is None and r.t is None and "only 3 matches" in r.reason
+        assert r.inliers.shape == (3,) and not r.inliers.any()
+
+    def test_degenerate_points(self):
+        X = np.stack([np.linspace(-50, 50, 10), np.zeros(10), np.zeros(10)], 1)   # collinear
+        uv = (X + [0, 0, 500.0]) @ K.T
+        r = solve_pnp(uv[:, :2] / uv[:, 2:], X, K)
+        assert not r.ok and "degenerate" in r.reason
+
+    def test_random_matches_give_no_consensus(self):
+        rng = np.random.default_rng(0)
+        r = solve_pnp(rng.uniform(0, 256, (30, 2)), rng.uniform(-50, 50, (30, 3)), K, reproj_px=0.5,
+                      iterations=100)
+        assert not r.ok and r.reason
+
+    @pytest.mark.parametrize("uv,X,Kbad", [((5, 3), (5, 3), None), ((5, 2), (5, 2), None), ((5, 2), (4, 3), None),
+                                           ((5, 2), (5, 3), (2, 2))])
+    def test_bad_shapes(self, uv, X, Kbad):
+        with pytest.raises(ValueError):
+            solve_pnp(np.zeros(uv), np.zeros(X), K if Kbad is None else np.eye(2))
+
+    def test_bad_threshold(self):
+        X, uv, _, _ = _scene()
+        with pytest.raises(ValueError, match="reproj_px"):
+            solve_pnp(uv, X, K, reproj_px=0)
