@@ -261,7 +261,8 @@ class PoseEstimator:
                 r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(R).float()[None],
                                       torch.from_numpy(t).float()[None])
             t_ref = r["t_refined"][0].double().numpy()
-            if np.isfinite(t_ref).all() and t_ref[2] > 0:
+            # no valid re-projected match: the refiner's output is meaningless, keep the PnP pose
+            if bool(r["ref_valid"][0].any()) and np.isfinite(t_ref).all() and t_ref[2] > 0:
                 t = t_ref
         tm["refine"] = (time.perf_counter() - t0) * 1e3
         score = float(p.inliers.sum()) / float(n)

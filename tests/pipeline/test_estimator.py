@@ -128,6 +128,11 @@ class TestRealNetwork:
         assert res.ok and res.n_matches == 20
         assert np.allclose(res.R, R) and np.allclose(res.t_init, t) and np.allclose(res.R_init, R)
         assert not np.allclose(res.t, t) and np.isfinite(res.t).all() and res.timings["refine"] > 0
+        # a PnP pose whose points all re-project outside the crop: no valid match, the PnP pose is kept
+        far = t + np.array([5000.0, 0.0, 0.0])
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, far, len(kp)))
+        res = est.estimate(np.zeros((120, 160, 3), np.uint8), K)
+        assert res.ok and np.array_equal(res.t, far)
 
 
 def _fixed(R, t, n):

@@ -1,0 +1,110 @@
+"""Query-to-pose latency of :class:`posematcher.PoseEstimator.estimate`: box zoom-in crop to 256x256, the network
+against a 16384-point template (cpu_small; pruned 16k -> 8k -> 4k), coarse matches, EPnP RANSAC + LM, 3D
+refinement.  kernel = ``use_kernels=True`` (the C++ kernels where built), reference = ``use_kernels=False``
+(pure torch), same seeded random weights; the outputs compared are the match count and the pose.
+
+No trained weights ship yet, so the coarse threshold is 0 (every mutual nearest neighbour is a match, as
+bm_model) and the template is random features on a 100 mm box: PnP sees random matches, finds no consensus
+and runs all its RANSAC iterations (the worst case for the PnP stage); a fixed pose then stands in for the PnP
+result so that the 3D refinement runs, as it would after a successful PnP with trained weights.
+
+Quick: 4096 points (to keep the quick table short); full: 16384 points.  Per-stage medians (crop, model, pnp,
+refine, total) are printed by running this file directly::
+
+    python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5]
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from _harness import Case  # noqa: E402
+
+CROP = 256
+
+
+def _setup(points: int, use_kernels: bool):
+    import numpy as np
+    import torch
+
+    from posematcher.model.config import PoseMatcherConfig
+    from posematcher.pose import PoseEstimator, Template
+
+    cfg = PoseMatcherConfig.preset("cpu_small")
+    g = torch.Generator().manual_seed(1)
+    cc, cf = cfg.backbone.coarse_dim, cfg.backbone.fine_dim
+    tpl = Template(torch.randn(points, cc, generator=g), torch.randn(points, cf, generator=g),
+                   (torch.rand(points, 3, generator=g) - 0.5) * 100, torch.rand(points, 2, generator=g) * CROP,
+                   torch.zeros(points, dtype=torch.int64), torch.eye(3)[None], torch.tensor([[0.0, 0.0, 600.0]]),
+                   torch.eye(3)[None], {"obj_id": 1, "weights_id": "random:cpu_small:0",
+                                        "model_config": cfg.to_dict()})
+    from posematcher.pose import estimator as E
+    from posematcher.pose.pnp import PnPResult, solve_pnp
+
+    def pnp_or_fixed(kp, *a, **k):          # the real PnP (timed), then a stand-in pose if it finds none
+        r = solve_pnp(kp, *a, **k)
+        return r if r.ok else PnPResult(np.eye(3), np.array([0.0, 0.0, 600.0]), np.ones(len(kp), bool))
+
+    E.solve_pnp = pnp_or_fixed
+    est = PoseEstimator(tpl, weights="random", use_kernels=use_kernels, overrides={"coarse": {"threshold": 0.0}},
+                        crop_size=CROP)
+    rng = np.random.default_rng(2)
+    image = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    K = np.array([[572.4, 0.0, 325.3], [0.0, 572.4, 242.0], [0.0, 0.0, 1.0]])
+    bbox = [220.0, 140.0, 200.0, 200.0]
+    return est, image, K, bbox
+
+
+def _make(points: int):
+    def make():
+        import numpy as np
+
+        kern, image, K, bbox = _setup(points, True)
+        ref, _, _, _ = _setup(points, False)
+
+        def run(est):
+            def fn():
+                r = est.estimate(image, K, bbox)
+                pose = np.zeros(12) if r.R is None else np.concatenate([np.ravel(r.R), np.asarray(r.t) / 100.0])
+                return np.concatenate([[float(r.n_matches)], pose])
+            return fn
+
+        return run(kern), run(ref)
+    return make
+
+
+def cases(quick: bool) -> list[Case]:
+    pts = [4096] if quick else [16384]
+    return [Case(op="pipeline", name=f"estimate_cpu_small_{CROP}_m{p // 1024}k", make=_make(p), tol=1e-3,
+                 repeats=5, extra={"points": p, "crop": CROP}) for p in pts]
+
+
+def _stages(points: int, threads: int, repeats: int) -> None:
+    import statistics
+
+    import torch
+
+    torch.set_num_threads(threads)
+    for use in (True, False):
+        est, image, K, bbox = _setup(points, use)
+        est.estimate(image, K, bbox)                      # warm-up
+        rows = [est.estimate(image, K, bbox).timings for _ in range(repeats)]
+        med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+        print(f"| {'kernel' if use else 'torch'} | {threads} | {points} | "
+              + " | ".join(f"{med[k]:.1f}" for k in ("crop", "model", "pnp", "refine", "total")) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="per-stage latency of PoseEstimator.estimate (milliseconds, median)")
+    ap.add_argument("--points", type=int, default=16384)
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    print("| path | threads | points | crop | model | pnp | refine | total |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    for t in (int(x) for x in a.threads.split(",")):
+        _stages(a.points, t, a.repeats)
