@@ -248,10 +248,9 @@ def _run_demo(args) -> int:
 # ------------------------------------------------------------------------------------------------- train
 
 def add_train(sub) -> None:
-    try:
+    register = None
+    if (Path(__file__).resolve().parent / "train" / "cli.py").is_file():   # importing it loads torch: only then
         from posematcher.train.cli import register
-    except ImportError:
-        register = None
     if register is not None:
         register(sub)
         return

@@ -9,6 +9,7 @@ Submodules are imported lazily (``from posematcher.data import Renderer`` import
 * :mod:`.three_view` -- view sets, the (query, T+, T-) sampler, ground truth, augmentations, ``ThreeViewDataset``
 * :mod:`.generate` -- ``render_training_set`` (``posematcher render``), ``make_hope_benchmark``
 * :mod:`.geometry`, :mod:`.textures` -- camera/pose helpers, procedural textures
+* :mod:`.procedural` -- ``textured_box``, a procedurally textured object needing no optional package (the demo's)
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ _EXPORTS = {
     "BackgroundSampler": "render",
     "BopWriter": "bop", "BopDataset": "bop", "load_detections": "bop", "write_detections": "bop",
     "ThreeViewConfig": "three_view", "ThreeViewDataset": "three_view", "fibonacci_views": "three_view",
-    "render_training_set": "generate", "make_hope_benchmark": "generate",
+    "render_training_set": "generate", "make_hope_benchmark": "generate", "textured_box": "procedural",
 }
 __all__ = sorted(_EXPORTS)
 
