@@ -49,9 +49,9 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
         :class:`PnPResult`; failures (fewer than 4 finite matches, RANSAC finding no consensus, a pose behind
         the camera, a non-finite solution) have ``R = t = None`` and a ``reason``.
 
-    The RANSAC pose, its LM refinement and -- when the inliers are near-planar (one box face), where EPnP + LM
-    can land on the mirrored solution of the planar ambiguity -- both IPPE solutions (LM-refined) compete: the
-    most inliers, then the lowest mean inlier reprojection error, wins.
+    The RANSAC pose, its LM refinement, SQPnP on the RANSAC inliers and -- when the inliers are near-planar (one
+    box face), where EPnP + LM can land on the mirrored solution of the planar ambiguity -- both IPPE solutions
+    (LM-refined) compete: the most inliers, then the lowest mean inlier reprojection error, wins.
     """
     import cv2
 
@@ -95,6 +95,11 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
             cands.append(cv2.solvePnPRefineLM(x[inl], u[inl], K, None, rvec.copy(), tvec.copy()))
         except cv2.error:
             pass
+    try:   # SQPnP on the inliers: OpenCV re-fits the RANSAC pose on them with EPnP, which can degrade it
+        _, rs, ts, _ = cv2.solvePnPGeneric(x[inl], u[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
+        cands += [(r_, t_) for r_, t_ in zip(rs, ts)]
+    except cv2.error:
+        pass
     if len(inl) >= 4 and _planarity(x[inl]) < 0.05:
         # near-planar inliers: EPnP + LM can settle in the mirrored solution of the planar ambiguity; IPPE
         # gives both solutions, LM-refined, and the best reprojection wins
