@@ -138,7 +138,8 @@ class PoseEstimator:
             seeded random initialisation with a notice; ``"random"``; a safetensors path).  Must be the
             weights the template was built with (ValueError otherwise).
         use_kernels: the C++ kernel path (default) or the pure-torch references.
-        model: an already built :class:`PoseMatcher` (skips ``weights``; its backbone must match the template's).
+        model: an already built :class:`PoseMatcher` (skips ``weights``; its backbone must match the template's;
+            its ``use_kernels`` is set to ``use_kernels``).
         config: an :class:`EstimatorConfig` (or pass its fields as keywords, e.g. ``crop_size=192``).
         overrides: network config changes on top of the template's, e.g. ``{"transformer": {"prune_keep":
             (0.3, 0.3)}}`` (pruning ablation) or ``{"fine": {"enabled": True}}`` (2D refinement).

@@ -93,6 +93,13 @@ class TestRealNetwork:
             if res.R is not None:
                 assert res.R.shape == (3, 3) and res.t.shape == (3,) and np.isfinite(res.t).all()
 
+    def test_batch(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64)
+        img = np.zeros((64, 64, 3), np.uint8)
+        out = est.estimate_batch([{"image": img, "K": K}, (img, K, [0, 0, 32, 32]), (img, K)], progress=False)
+        assert len(out) == 3 and all(isinstance(r, PoseResult) for r in out)
+        assert out[0].n_matches == out[2].n_matches
+
     def test_no_match_gives_a_reason(self, template):
         # threshold 1: no dual-softmax confidence reaches it, so there is no match
         strict = tiny_pose_model(coarse={"threshold": 1.0})
