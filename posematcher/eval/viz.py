@@ -109,9 +109,9 @@ def draw_estimate(rgb: np.ndarray, K: np.ndarray, result, R_gt: np.ndarray, t_gt
     bar = np.full((40, img.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, f"{len(kp)} matches, {int(inl.sum())} inliers; colour = object coords", (6, 16),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(bar, ("GT green, " if R_gt is not None else "") + "estimate red" + ("" if result is not None and result.R is not None else
-                                                  " (no pose)"), (out_h + 10, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
-                (0, 0, 0), 1, cv2.LINE_AA)
+    has_pose = result is not None and result.R is not None
+    legend = ("GT green, " if R_gt is not None else "") + "estimate red" + ("" if has_pose else " (no pose)")
+    cv2.putText(bar, legend, (out_h + 10, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     if caption:
         cv2.putText(bar, caption[:110], (6, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     return np.concatenate([img, bar], 0)

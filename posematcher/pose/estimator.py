@@ -179,8 +179,8 @@ class PoseEstimator:
             model.use_kernels = bool(use_kernels)
             self.weights_id = "unnamed"
         if model.config.backbone != tcfg.backbone:
-            raise ValueError(f"model: its backbone {model.config.backbone} differs from the template's {tcfg.backbone}; "
-                             f"the template's features come from another network")
+            raise ValueError(f"model: its backbone {model.config.backbone} differs from the template's "
+                             f"{tcfg.backbone}; the template's features come from another network")
         if config.refine == "2d" and model.fine_matcher is None:
             raise ValueError("refine: '2d' needs the 2D fine matcher (network config fine.enabled = True, e.g. "
                              "overrides={'fine': {'enabled': True}}; trained weights must have it)")
