@@ -1,8 +1,8 @@
 """``posematcher`` command line: one subcommand per function ``add_<name>(subparsers)``.
 
-Subcommands: demo, render, make-benchmark, train, build-template, estimate, evaluate, bench.  To add one: write
+Subcommands: demo, render, make-benchmark, train, train-summary, build-template, estimate, evaluate, bench.  To add one: write
 ``add_<name>(sub)`` that registers its parser with ``set_defaults(func=run)``, ``run(args) -> int``, and append
-it to ``SUBCOMMANDS``.  ``train`` is registered by ``posematcher.train.cli.register`` when the trainer is present.
+it to ``SUBCOMMANDS``.  ``train`` and ``train-summary`` are registered by ``posematcher.train.cli``.
 Import heavy modules inside ``run`` so ``posematcher --help`` stays fast.
 
 Library errors (ValueError, TypeError, OSError such as a missing file, a missing optional package, EGL being
@@ -248,20 +248,15 @@ def _run_demo(args) -> int:
 # ------------------------------------------------------------------------------------------------- train
 
 def add_train(sub) -> None:
-    register = None
-    if (Path(__file__).resolve().parent / "train" / "cli.py").is_file():   # importing it loads torch: only then
-        from posematcher.train.cli import register
-    if register is not None:
-        register(sub)
-        return
-    p = sub.add_parser("train", help="train PoseMatcher (the trainer is not in this build)",
-                       description="Trains PoseMatcher on a BOP render cache (posematcher.train).")
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=_run_train_missing)
+    from posematcher.train.cli import register
+
+    register(sub)
 
 
-def _run_train_missing(args) -> int:
-    raise ImportError("train: the trainer (posematcher.train.cli) is not part of this build yet")
+def add_train_summary(sub) -> None:
+    from posematcher.train.cli import register_summary
+
+    register_summary(sub)
 
 
 # ---------------------------------------------------------------------------------------- build-template
@@ -447,8 +442,8 @@ def _run_bench(args) -> int:
     return int(_bench_main()(rest) or 0)
 
 
-SUBCOMMANDS: list[Callable] = [add_demo, add_render, add_make_benchmark, add_train, add_build_template,
-                               add_estimate, add_evaluate, add_bench]
+SUBCOMMANDS: list[Callable] = [add_demo, add_render, add_make_benchmark, add_train, add_train_summary,
+                               add_build_template, add_estimate, add_evaluate, add_bench]
 
 
 class _Parser(argparse.ArgumentParser):
