@@ -196,7 +196,8 @@ def _template_ok(tpl, want: dict) -> bool:
 def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
              log: Callable[[str], None] | None = None, on_query: Callable[[dict], None] | None = None) -> dict:
     """Runs the evaluation (module docstring) and returns the ``summary.json`` dict.  ``on_query(record)`` is
-    called after each query (the demo prints from it)."""
+    called after each query (the demo prints from it; the per-query progress bar is then off).  ``progress``:
+    progress bars (template building, queries); ``log``: where the per-object messages go."""
     from tqdm import tqdm
 
     from ..data.bop import BopDataset
@@ -251,8 +252,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     diameters = {}
     total_time, t_build = 0.0, 0.0
     n_total = sum(len(v) for v in by_obj.values())
-    bar = tqdm(total=n_total, desc=f"evaluate {cfg.method}", unit="query", disable=not progress,
-               dynamic_ncols=True)
+    bar = tqdm(total=n_total, desc=f"evaluate {cfg.method}", unit="query", disable=not progress or on_query is not None,
+               dynamic_ncols=True)                 # an on_query callback reports the progress itself
     try:
         for oid in sorted(by_obj):
             qs = by_obj[oid]
@@ -291,7 +292,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 if tpl is None:
                     tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
                                          sampling=cfg.sampling, view_percent=cfg.template_percent,
-                                         crop_size=cfg.template_crop, seed=cfg.seed)
+                                         crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed}
                 if cfg.reproj_px is not None:
