@@ -8,7 +8,8 @@ Layout (LoFTR): queries ``[B, L, H, D]``, keys ``[B, S, H, D]``, values ``[B, S,
 Masked queries give zero rows; masked keys/values do not contribute.
 
 The C++ path (``posematcher._core``, csrc/linear_attention.h) runs for CPU float32/float64 tensors: forward and
-backward kernels behind :class:`torch.autograd.Function` s (first-order gradients only; double backward raises).
+backward kernels as ``torch.library`` custom ops (:mod:`posematcher.ops.library`, so ``torch.compile`` traces
+them) behind :class:`torch.autograd.Function` s (first-order gradients only; double backward raises).
 Each forward saves the small per-head ``[KV | Ksum]`` matrix ``[B, H, D, Dv + 1]`` and its outputs; the
 backward recomputes phi(q), phi(k) from the inputs.
 """
@@ -16,8 +17,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch.autograd.function import once_differentiable
 
+from . import library
 from ._validate import check_backend, check_mask, check_tensor, use_core
 
 __all__ = ["linear_attention", "io_attention", "linear_attention_ref", "io_attention_ref", "EPS"]
@@ -67,65 +68,41 @@ def _check_qkv(q, k, v, q_mask, kv_mask, names=("q", "k", "v", "q_mask", "kv_mas
     check_mask(kv_mask, nkm, (B, k.shape[1]), "[B, S]")
 
 
-def _np(t: torch.Tensor | None):
-    """Zero-copy NumPy view of a contiguous CPU tensor (None stays None)."""
-    return None if t is None else t.detach().numpy()
-
-
 class _LinearAttentionCore(torch.autograd.Function):
-    """linear_attention through posematcher._core (inputs already validated and contiguous)."""
+    """linear_attention through the ``posematcher::linear_attention`` custom op (inputs validated, contiguous);
+    the backward is :func:`posematcher.ops.library.linear_attention_backward`, the op's registered autograd."""
 
     @staticmethod
-    def forward(ctx, q, k, v, q_mask, kv_mask):
-        from ._core import require_core
-
-        out, kv = require_core().linear_attention_fwd(_np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask), EPS,
-                                                      torch.get_num_threads())
-        out = torch.from_numpy(out)
-        ctx.save_for_backward(q, k, v, q_mask, kv_mask, out)
-        ctx.kv = torch.from_numpy(kv)
+    def forward(ctx, q, k, v, q_mask, kv_mask, eps):
+        out, kv = torch.ops.posematcher.linear_attention(q, k, v, q_mask, kv_mask, eps)
+        ctx.save_for_backward(q, k, v, q_mask, kv_mask, out, kv)
+        ctx.eps = eps
         return out
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_out):
-        from ._core import require_core
-
-        q, k, v, q_mask, kv_mask, out = ctx.saved_tensors
-        dq, dk, dv = require_core().linear_attention_bwd(
-            _np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask), _np(out), _np(ctx.kv), _np(grad_out.contiguous()),
-            EPS, torch.get_num_threads())
-        return torch.from_numpy(dq), torch.from_numpy(dk), torch.from_numpy(dv), None, None
+        q, k, v, q_mask, kv_mask, out, kv = ctx.saved_tensors
+        return (*library.linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, ctx.eps),
+                None, None, None)
 
 
 class _IOAttentionCore(torch.autograd.Function):
-    """io_attention through posematcher._core (inputs already validated and contiguous)."""
+    """io_attention through the ``posematcher::io_attention`` custom op (inputs validated, contiguous); the
+    backward is :func:`posematcher.ops.library.io_attention_backward`, the op's registered autograd."""
 
     @staticmethod
-    def forward(ctx, q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o):
-        from ._core import require_core
-
+    def forward(ctx, q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps):
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None: the kernel skips it
-        *outs, kv_i, kv_o = require_core().io_attention_fwd(
-            _np(q_i), _np(k_i), _np(v_i), _np(q_o), _np(k_o), _np(v_o), _np(mask_i), _np(mask_o), EPS,
-            torch.get_num_threads())
-        outs = tuple(torch.from_numpy(o) for o in outs)
-        ctx.save_for_backward(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, *outs)
-        ctx.kv = (torch.from_numpy(kv_i), torch.from_numpy(kv_o))
-        return outs
+        *outs, kv_i, kv_o = torch.ops.posematcher.io_attention(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
+        ctx.save_for_backward(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, *outs, kv_i, kv_o)
+        ctx.eps = eps
+        return tuple(outs)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, *grads):
-        from ._core import require_core
-
         saved = ctx.saved_tensors
-        if all(g is None for g in grads):
-            return (None,) * 8
-        gs = [None if g is None else _np(g.contiguous()) for g in grads]
-        d = require_core().io_attention_bwd(*(_np(t) for t in saved), _np(ctx.kv[0]), _np(ctx.kv[1]), *gs, EPS,
-                                            torch.get_num_threads())
-        return (*(torch.from_numpy(x) for x in d), None, None)
+        d = library.io_attention_backward(saved[:12], saved[12], saved[13], grads, ctx.eps)
+        return (*d, None, None, None)
 
 
 def _contig(*ts: torch.Tensor | None) -> tuple:
@@ -138,13 +115,14 @@ def _degenerate(q: torch.Tensor, v: torch.Tensor) -> bool:
 
 
 def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_mask: torch.Tensor | None = None,
-                     kv_mask: torch.Tensor | None = None, backend: str = "auto") -> torch.Tensor:
+                     kv_mask: torch.Tensor | None = None, backend: str = "auto", eps: float = EPS) -> torch.Tensor:
     """Linear attention ``[B, L, H, Dv]`` of queries ``q [B, L, H, D]`` over ``k [B, S, H, D]``, ``v [B, S, H, Dv]``.
 
     Args:
         q_mask: ``[B, L]`` bool, True = valid query (masked rows of the output are 0).
         kv_mask: ``[B, S]`` bool, True = valid key/value.
         backend: ``"auto"`` (C++ kernel for CPU float32/float64 when built, else torch), ``"core"``, ``"torch"``.
+        eps: added to the normaliser (LoFTR: 1e-6).
 
     The C++ path is differentiable in q, k, v (first order) and runs on ``torch.get_num_threads()`` threads.
 
@@ -156,15 +134,16 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_mask: 
     check_backend(backend)
     _check_qkv(q, k, v, q_mask, kv_mask)
     if backend == "auto" and _degenerate(q, v):
-        return linear_attention_ref(q, k, v, q_mask, kv_mask)
+        return linear_attention_ref(q, k, v, q_mask, kv_mask, eps)
     if use_core(backend, q, k, v, q_mask, kv_mask):
-        return _LinearAttentionCore.apply(*_contig(q, k, v, q_mask, kv_mask))
-    return linear_attention_ref(q, k, v, q_mask, kv_mask)
+        return _LinearAttentionCore.apply(*_contig(q, k, v, q_mask, kv_mask), float(eps))
+    return linear_attention_ref(q, k, v, q_mask, kv_mask, eps)
 
 
 def io_attention(q_i: torch.Tensor, k_i: torch.Tensor, v_i: torch.Tensor, q_o: torch.Tensor, k_o: torch.Tensor,
                  v_o: torch.Tensor, mask_i: torch.Tensor | None = None, mask_o: torch.Tensor | None = None,
-                 backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                 backend: str = "auto", eps: float = EPS
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The four attentions of one IO-Layer from each modality's Q/K/V computed once.
 
     Image tokens ``q_i, k_i, v_i [B, N, H, D]``, object points ``q_o, k_o, v_o [B, M, H, D]``, masks
@@ -195,7 +174,7 @@ def io_attention(q_i: torch.Tensor, k_i: torch.Tensor, v_i: torch.Tensor, q_o: t
     if q_i.dtype != q_o.dtype:
         raise TypeError(f"q_o: expected the image inputs' dtype {q_i.dtype}, got {q_o.dtype}")
     if backend == "auto" and _degenerate(q_i, v_i):
-        return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o)
+        return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
     if use_core(backend, q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o):
-        return _IOAttentionCore.apply(*_contig(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o))
-    return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o)
+        return _IOAttentionCore.apply(*_contig(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o), float(eps))
+    return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)

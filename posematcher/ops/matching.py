@@ -140,12 +140,12 @@ def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
     check_backend(backend)
     _check(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)
     if use_core(backend, feat_i, feat_o, mask_i, mask_o):
-        from ._core import require_core
+        from . import library  # noqa: F401  (registers posematcher::dual_softmax_match)
 
-        def arr(t):
-            return None if t is None else t.detach().contiguous().numpy()
+        def arg(t):
+            return None if t is None else t.detach().contiguous()
 
-        out = require_core().dual_softmax_match(arr(feat_i), arr(feat_o), float(temperature), float(threshold),
-                                                arr(mask_i), arr(mask_o), scale, torch.get_num_threads())
-        return Matches(*(torch.from_numpy(x) for x in out))
+        out = torch.ops.posematcher.dual_softmax_match(arg(feat_i), arg(feat_o), float(temperature),
+                                                       float(threshold), arg(mask_i), arg(mask_o), scale)
+        return Matches(*out)
     return dual_softmax_match_ref(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)

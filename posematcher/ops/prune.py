@@ -32,7 +32,7 @@ def _check(score, keep, tensors):
     B, M = score.shape
     if M == 0:
         raise ValueError("score: expected shape [B, M] with M >= 1, got M = 0")
-    if torch.isnan(score).any():
+    if not torch.compiler.is_compiling() and torch.isnan(score).any():  # compiled: the op raises at run time
         raise ValueError("score: contains NaN (use -inf for points that must be pruned)")
     for j, t in enumerate(tensors):
         if not isinstance(t, torch.Tensor):
@@ -79,9 +79,8 @@ def topk_prune(score: torch.Tensor, keep: int | float, *tensors: torch.Tensor, b
     check_backend(backend)
     k = _check(score, keep, tensors)
     if use_core(backend, score):
-        from ._core import require_core
+        from . import library  # noqa: F401  (registers posematcher::topk_prune)
 
-        idx = torch.from_numpy(require_core().topk_prune(score.detach().contiguous().numpy(), k,
-                                                         torch.get_num_threads()))
+        idx = torch.ops.posematcher.topk_prune(score.detach().contiguous(), k)
         return (idx, *_gather(idx, tensors))
     return topk_prune_ref(score, keep, *tensors)
