@@ -9,7 +9,10 @@ Masked queries give zero rows; masked keys/values do not contribute.
 
 The C++ path (``posematcher._core``, csrc/linear_attention.h) runs for CPU float32/float64 tensors: forward and
 backward kernels as ``torch.library`` custom ops (:mod:`posematcher.ops.library`, so ``torch.compile`` traces
-them) behind :class:`torch.autograd.Function` s (first-order gradients only; double backward raises).
+them) behind :class:`torch.autograd.Function` s in eager mode (first-order gradients only; double backward
+raises).  Under ``torch.compile`` the wrappers call the custom op directly (Dynamo cannot trace an
+autograd.Function given one tensor twice, as in self-attention); its registered autograd calls the same backward
+helper as the Function.
 Each forward saves the small per-head ``[KV | Ksum]`` matrix ``[B, H, D, Dv + 1]`` and its outputs; the
 backward recomputes phi(q), phi(k) from the inputs.
 """
@@ -136,6 +139,8 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_mask: 
     if backend == "auto" and _degenerate(q, v):
         return linear_attention_ref(q, k, v, q_mask, kv_mask, eps)
     if use_core(backend, q, k, v, q_mask, kv_mask):
+        if torch.compiler.is_compiling():  # traced: the op and its registered autograd (same backward helper)
+            return torch.ops.posematcher.linear_attention(*_contig(q, k, v, q_mask, kv_mask), float(eps))[0]
         return _LinearAttentionCore.apply(*_contig(q, k, v, q_mask, kv_mask), float(eps))
     return linear_attention_ref(q, k, v, q_mask, kv_mask, eps)
 
@@ -176,5 +181,8 @@ def io_attention(q_i: torch.Tensor, k_i: torch.Tensor, v_i: torch.Tensor, q_o: t
     if backend == "auto" and _degenerate(q_i, v_i):
         return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
     if use_core(backend, q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o):
+        if torch.compiler.is_compiling():  # traced: the op and its registered autograd (same backward helper)
+            return tuple(torch.ops.posematcher.io_attention(*_contig(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o),
+                                                            float(eps))[:4])
         return _IOAttentionCore.apply(*_contig(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o), float(eps))
     return io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)

@@ -1,0 +1,11 @@
+"""Drop-in ``torch.nn`` modules over posematcher's kernels (:mod:`posematcher.ops`), ``torch.compile``-safe.
+
+``LinearAttention`` replaces LoFTR's / kornia's module of the same name; ``IOAttention`` is the IO-Layer's fused
+four-way attention; ``DualSoftmaxMatcher`` and ``TopKPrune`` wrap the coarse matcher and the pruning.
+"""
+from .dual_softmax_matcher import DualSoftmaxMatcher
+from .io_attention import IOAttention
+from .linear_attention import LinearAttention
+from .topk_prune import TopKPrune
+
+__all__ = ["LinearAttention", "IOAttention", "DualSoftmaxMatcher", "TopKPrune"]

@@ -1,0 +1,59 @@
+"""Drop-in replacement of LoFTR's / kornia's ``LinearAttention`` module backed by the C++ kernel."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..ops.attention import EPS, linear_attention
+
+__all__ = ["LinearAttention"]
+
+_HALF = (torch.float16, torch.bfloat16)
+
+
+def _as_bool_mask(mask: torch.Tensor | None) -> torch.Tensor | None:
+    """kornia multiplies by the mask, so 0/1 float or int masks work there too: non-zero = valid."""
+    if mask is None or not isinstance(mask, torch.Tensor) or mask.dtype == torch.bool:
+        return mask
+    return mask != 0
+
+
+class LinearAttention(nn.Module):
+    """Linear attention (Katharopoulos et al. 2020) with phi(x) = elu(x) + 1, as in LoFTR and
+    ``kornia.feature.loftr.loftr_module.linear_attention.LinearAttention`` (same constructor, same ``forward``
+    signature, same outputs to float rounding; kornia's ``values / S ... * S`` rescaling cancels exactly).
+
+    CPU float32/float64 inputs run the C++ kernel (``posematcher::linear_attention``, differentiable in the
+    queries, keys and values, ``torch.compile``-traceable); other devices use the torch reference; float16 and
+    bfloat16 are evaluated in float32 and rounded back (as kornia does).
+
+    Args:
+        eps: added to the normaliser. Default: 1e-6.
+
+    Shapes:
+        queries ``[N, L, H, D]``, keys ``[N, S, H, D]``, values ``[N, S, H, Dv]``, q_mask ``[N, L]``,
+        kv_mask ``[N, S]`` (bool, True = valid; other dtypes: non-zero = valid) -> ``[N, L, H, Dv]``.
+        Masked queries give zero rows; masked keys/values do not contribute.
+
+    Example:
+        >>> attn = LinearAttention()
+        >>> q = k = v = torch.randn(2, 6, 8, 4)
+        >>> attn(q, k, v).shape
+        torch.Size([2, 6, 8, 4])
+    """
+
+    def __init__(self, eps: float = EPS) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+                q_mask: torch.Tensor | None = None, kv_mask: torch.Tensor | None = None) -> torch.Tensor:
+        q_mask, kv_mask = _as_bool_mask(q_mask), _as_bool_mask(kv_mask)
+        dtype = queries.dtype if isinstance(queries, torch.Tensor) else None
+        if dtype in _HALF:
+            out = linear_attention(queries.float(), keys.float(), values.float(), q_mask, kv_mask, eps=self.eps)
+            return out.to(dtype)
+        return linear_attention(queries, keys, values, q_mask, kv_mask, eps=self.eps)
+
+    def extra_repr(self) -> str:
+        return f"eps={self.eps}"
