@@ -5,7 +5,7 @@ four-way attention; ``DualSoftmaxMatcher`` and ``TopKPrune`` wrap the coarse mat
 """
 from .dual_softmax_matcher import DualSoftmaxMatcher
 from .io_attention import IOAttention
-from .linear_attention import LinearAttention
+from .linear_attention import LinearAttention, swap_linear_attention
 from .topk_prune import TopKPrune
 
-__all__ = ["LinearAttention", "IOAttention", "DualSoftmaxMatcher", "TopKPrune"]
+__all__ = ["LinearAttention", "swap_linear_attention", "IOAttention", "DualSoftmaxMatcher", "TopKPrune"]

@@ -6,7 +6,7 @@ from torch import nn
 
 from ..ops.attention import EPS, linear_attention
 
-__all__ = ["LinearAttention"]
+__all__ = ["LinearAttention", "swap_linear_attention"]
 
 _HALF = (torch.float16, torch.bfloat16)
 
@@ -57,3 +57,26 @@ class LinearAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return f"eps={self.eps}"
+
+
+def swap_linear_attention(model: nn.Module) -> int:
+    """Replaces, in place, every submodule of ``model`` that is kornia's / LoFTR's ``LinearAttention`` (a module
+    of that class name with an ``eps`` attribute, not already ours) by :class:`LinearAttention` with the same
+    ``eps``; returns the number replaced.  No weights move: linear attention has no parameters.
+
+    Example:
+        >>> from torch import nn
+        >>> class LinearAttention(nn.Module):  # stands in for kornia's
+        ...     eps = 1e-6
+        >>> layer = nn.Module(); layer.attention = LinearAttention()
+        >>> swap_linear_attention(layer), type(layer.attention).__module__
+        (1, 'posematcher.nn.linear_attention')
+    """
+    n = 0
+    for parent in list(model.modules()):
+        for name, child in list(parent.named_children()):
+            if (type(child).__name__ == "LinearAttention" and not isinstance(child, LinearAttention)
+                    and hasattr(child, "eps")):
+                setattr(parent, name, LinearAttention(eps=float(child.eps)))
+                n += 1
+    return n
