@@ -29,11 +29,11 @@ def texture_pair(height: int, width: int, shift: tuple[int, int] = (12, 20), see
     return big[..., :height, :width].contiguous(), big[..., dy:dy + height, dx:dx + width].contiguous()
 
 
-def build_pair(seed: int = 0, thr: float = 0.0):
+def build_pair(seed: int = 0, thr: float = 0.0, border_rm: int = 0):
     """``(kornia_loftr, swapped_loftr, n_swapped)``: the same random weights, kornia's and our attention.
 
     ``thr``: the coarse match threshold (random weights give flat dual-softmax scores: kornia's 0.2 keeps none;
-    0 keeps every mutual nearest neighbour)."""
+    0 keeps every mutual nearest neighbour); ``border_rm``: coarse border cells dropped (kornia: 2)."""
     import kornia.feature as KF
     from kornia.feature.loftr.loftr import default_cfg
 
@@ -41,6 +41,7 @@ def build_pair(seed: int = 0, thr: float = 0.0):
 
     cfg = copy.deepcopy(default_cfg)
     cfg["match_coarse"]["thr"] = thr
+    cfg["match_coarse"]["border_rm"] = border_rm
     torch.manual_seed(seed)
     ref = KF.LoFTR(pretrained=None, config=cfg).eval()
     ours = copy.deepcopy(ref)
