@@ -1,5 +1,5 @@
 # posematcher: set-up and the main jobs. Every target does its own set-up, idempotently.
-#   make demo   - the main job (bundled object, shipped weights)
+#   make demo   - the main job: posematcher demo (procedural object, shipped weights, offline)
 #   make test   - the test suite
 #   make bench  - the quick kernel benchmark table (bench/run_all.py --quick)
 #   make asan-test - the kernel tests against an AddressSanitizer + UBSan build of the core
@@ -44,7 +44,7 @@ bench: build
 	$(PY) bench/run_all.py --quick
 
 demo: build
-	$(PY) bench/run_all.py --quick
+	$(PY) -m posematcher demo
 
 asan-build: venv
 	$(call cmake_build,build/asan,-DPOSEMATCHER_SANITIZE=ON)
