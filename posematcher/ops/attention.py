@@ -77,7 +77,7 @@ class _LinearAttentionCore(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q, k, v, q_mask, kv_mask, eps):
-        out, kv = torch.ops.posematcher.linear_attention(q, k, v, q_mask, kv_mask, eps)
+        out, kv = library.call("linear_attention", q, k, v, q_mask, kv_mask, eps)
         ctx.save_for_backward(q, k, v, q_mask, kv_mask, out, kv)
         ctx.eps = eps
         return out
@@ -96,7 +96,7 @@ class _IOAttentionCore(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps):
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None: the kernel skips it
-        *outs, kv_i, kv_o = torch.ops.posematcher.io_attention(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
+        *outs, kv_i, kv_o = library.call("io_attention", q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
         ctx.save_for_backward(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, *outs, kv_i, kv_o)
         ctx.eps = eps
         return tuple(outs)

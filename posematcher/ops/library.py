@@ -3,7 +3,9 @@
 Each op has a real CPU implementation (``posematcher._core``), a fake (meta) implementation giving output shapes
 and dtypes without running the kernel, and, for the differentiable ones, a registered autograd formula.  The
 eager wrappers in :mod:`posematcher.ops.attention`, :mod:`~posematcher.ops.matching` and
-:mod:`~posematcher.ops.prune` call these same ops, and the attention autograd (the ``autograd.Function`` s and
+:mod:`~posematcher.ops.prune` call these ops while ``torch.compile`` traces and the ops' implementation
+functions directly in eager mode (:func:`call`: a Python custom op's first call imports ``torch._dynamo``, ~3 s and
+~70 MB), and the attention autograd (the ``autograd.Function`` s and
 ``register_autograd``) share one backward helper each (:func:`linear_attention_backward`,
 :func:`io_attention_backward`) over the backward ops, so eager and compiled code run the same functions.
 
@@ -28,7 +30,7 @@ import torch
 
 from ._core import HAS_CORE, require_core
 
-__all__ = ["HAS_CORE", "linear_attention_backward", "io_attention_backward", "OPS"]
+__all__ = ["HAS_CORE", "call", "linear_attention_backward", "io_attention_backward", "OPS"]
 
 OPS = ("posematcher::linear_attention", "posematcher::linear_attention_backward", "posematcher::io_attention",
        "posematcher::io_attention_backward", "posematcher::dual_softmax_match", "posematcher::topk_prune")
@@ -45,14 +47,62 @@ def _t(a) -> Tensor:
     return torch.from_numpy(a)
 
 
+# The kernels' plain implementations: the custom ops' bodies, also called directly by the eager wrappers (a Python
+# custom op's first call imports torch._dynamo, ~3 s and ~70 MB, which eager users should not pay).
+
+def linear_attention_fwd_impl(q, k, v, q_mask, kv_mask, eps):
+    out, kv = require_core().linear_attention_fwd(_np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask), eps,
+                                                  torch.get_num_threads())
+    return _t(out), _t(kv)
+
+
+def linear_attention_bwd_impl(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps):
+    dq, dk, dv = require_core().linear_attention_bwd(_np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask), _np(out),
+                                                     _np(kv), _np(grad_out), eps, torch.get_num_threads())
+    return _t(dq), _t(dk), _t(dv)
+
+
+def io_attention_fwd_impl(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps):
+    outs = require_core().io_attention_fwd(_np(q_i), _np(k_i), _np(v_i), _np(q_o), _np(k_o), _np(v_o), _np(mask_i),
+                                           _np(mask_o), eps, torch.get_num_threads())
+    return tuple(_t(o) for o in outs)
+
+
+def io_attention_bwd_impl(*args):
+    *ts, eps = args
+    d = require_core().io_attention_bwd(*(_np(t) for t in ts), eps, torch.get_num_threads())
+    return tuple(_t(x) for x in d)
+
+
+def dual_softmax_match_impl(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale):
+    out = require_core().dual_softmax_match(_np(feat_i), _np(feat_o), temperature, threshold, _np(mask_i),
+                                            _np(mask_o), scale, torch.get_num_threads())
+    return tuple(_t(x) for x in out)
+
+
+def topk_prune_impl(score, k):
+    return _t(require_core().topk_prune(_np(score), k, torch.get_num_threads()))
+
+
+def call(name: str, *args):
+    """``torch.ops.posematcher.<name>(*args)`` while ``torch.compile`` traces, else its implementation directly
+    (the same function the op runs)."""
+    if torch.compiler.is_compiling():
+        return getattr(torch.ops.posematcher, name)(*args)
+    return _IMPLS[name](*args)
+
+
+_IMPLS = {"linear_attention": linear_attention_fwd_impl, "linear_attention_backward": linear_attention_bwd_impl,
+          "io_attention": io_attention_fwd_impl, "io_attention_backward": io_attention_bwd_impl,
+          "dual_softmax_match": dual_softmax_match_impl, "topk_prune": topk_prune_impl}
+
+
 if HAS_CORE:
     # ---------------------------------------------------------------- linear attention
     @torch.library.custom_op("posematcher::linear_attention", mutates_args=(), device_types="cpu")
     def _linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None, kv_mask: Tensor | None,
                           eps: float) -> tuple[Tensor, Tensor]:
-        out, kv = require_core().linear_attention_fwd(_np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask), eps,
-                                                      torch.get_num_threads())
-        return _t(out), _t(kv)
+        return linear_attention_fwd_impl(q, k, v, q_mask, kv_mask, eps)
 
     @_linear_attention.register_fake
     def _(q, k, v, q_mask, kv_mask, eps):
@@ -64,10 +114,7 @@ if HAS_CORE:
     def _linear_attention_backward(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None, kv_mask: Tensor | None,
                                    out: Tensor, kv: Tensor, grad_out: Tensor,
                                    eps: float) -> tuple[Tensor, Tensor, Tensor]:
-        dq, dk, dv = require_core().linear_attention_bwd(_np(q), _np(k), _np(v), _np(q_mask), _np(kv_mask),
-                                                         _np(out), _np(kv), _np(grad_out), eps,
-                                                         torch.get_num_threads())
-        return _t(dq), _t(dk), _t(dv)
+        return linear_attention_bwd_impl(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps)
 
     @_linear_attention_backward.register_fake
     def _(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps):
@@ -78,9 +125,7 @@ if HAS_CORE:
     def _io_attention(q_i: Tensor, k_i: Tensor, v_i: Tensor, q_o: Tensor, k_o: Tensor, v_o: Tensor,
                       mask_i: Tensor | None, mask_o: Tensor | None,
                       eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-        outs = require_core().io_attention_fwd(_np(q_i), _np(k_i), _np(v_i), _np(q_o), _np(k_o), _np(v_o),
-                                               _np(mask_i), _np(mask_o), eps, torch.get_num_threads())
-        return tuple(_t(o) for o in outs)
+        return io_attention_fwd_impl(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps)
 
     @_io_attention.register_fake
     def _(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, eps):
@@ -96,11 +141,8 @@ if HAS_CORE:
                                g_self_i: Tensor | None, g_cross_i: Tensor | None, g_self_o: Tensor | None,
                                g_cross_o: Tensor | None,
                                eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-        d = require_core().io_attention_bwd(
-            _np(q_i), _np(k_i), _np(v_i), _np(q_o), _np(k_o), _np(v_o), _np(mask_i), _np(mask_o), _np(self_i),
-            _np(cross_i), _np(self_o), _np(cross_o), _np(kv_i), _np(kv_o), _np(g_self_i), _np(g_cross_i),
-            _np(g_self_o), _np(g_cross_o), eps, torch.get_num_threads())
-        return tuple(_t(x) for x in d)
+        return io_attention_bwd_impl(q_i, k_i, v_i, q_o, k_o, v_o, mask_i, mask_o, self_i, cross_i, self_o, cross_o,
+                                     kv_i, kv_o, g_self_i, g_cross_i, g_self_o, g_cross_o, eps)
 
     @_io_attention_backward.register_fake
     def _(q_i, k_i, v_i, q_o, k_o, v_o, *rest):
@@ -111,9 +153,7 @@ if HAS_CORE:
     def _dual_softmax_match(feat_i: Tensor, feat_o: Tensor, temperature: float, threshold: float,
                             mask_i: Tensor | None, mask_o: Tensor | None,
                             scale: str) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        out = require_core().dual_softmax_match(_np(feat_i), _np(feat_o), temperature, threshold, _np(mask_i),
-                                                _np(mask_o), scale, torch.get_num_threads())
-        return tuple(_t(x) for x in out)
+        return dual_softmax_match_impl(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)
 
     @_dual_softmax_match.register_fake
     def _(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale):
@@ -125,9 +165,9 @@ if HAS_CORE:
     # ---------------------------------------------------------------- top-k selection
     @torch.library.custom_op("posematcher::topk_prune", mutates_args=(), device_types="cpu")
     def _topk_prune(score: Tensor, k: int) -> Tensor:
-        if torch.isnan(score).any():
+        if torch.isnan(score).any():  # eager callers check before (prune._check); traced code cannot
             raise ValueError("score: contains NaN (use -inf for points that must be pruned)")
-        return _t(require_core().topk_prune(_np(score), k, torch.get_num_threads()))
+        return topk_prune_impl(score, k)
 
     @_topk_prune.register_fake
     def _(score, k):
@@ -137,8 +177,7 @@ if HAS_CORE:
 def linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps):
     """``(dq, dk, dv)`` through ``posematcher::linear_attention_backward`` (shared by the autograd.Function and
     the op's registered autograd)."""
-    return torch.ops.posematcher.linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv,
-                                                          grad_out.contiguous(), eps)
+    return call("linear_attention_backward", q, k, v, q_mask, kv_mask, out, kv, grad_out.contiguous(), eps)
 
 
 def io_attention_backward(saved, kv_i, kv_o, grads, eps):
@@ -147,7 +186,7 @@ def io_attention_backward(saved, kv_i, kv_o, grads, eps):
     if all(g is None for g in grads):
         return (None,) * 6
     gs = [None if g is None else g.contiguous() for g in grads]
-    return torch.ops.posematcher.io_attention_backward(*saved, kv_i, kv_o, *gs, eps)
+    return call("io_attention_backward", *saved, kv_i, kv_o, *gs, eps)
 
 
 if HAS_CORE:

@@ -140,12 +140,12 @@ def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
     check_backend(backend)
     _check(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)
     if use_core(backend, feat_i, feat_o, mask_i, mask_o):
-        from . import library  # noqa: F401  (registers posematcher::dual_softmax_match)
+        from . import library
 
         def arg(t):
             return None if t is None else t.detach().contiguous()
 
-        out = torch.ops.posematcher.dual_softmax_match(arg(feat_i), arg(feat_o), float(temperature),
-                                                       float(threshold), arg(mask_i), arg(mask_o), scale)
+        out = library.call("dual_softmax_match", arg(feat_i), arg(feat_o), float(temperature), float(threshold),
+                           arg(mask_i), arg(mask_o), scale)
         return Matches(*out)
     return dual_softmax_match_ref(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale)

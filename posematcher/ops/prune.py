@@ -79,8 +79,8 @@ def topk_prune(score: torch.Tensor, keep: int | float, *tensors: torch.Tensor, b
     check_backend(backend)
     k = _check(score, keep, tensors)
     if use_core(backend, score):
-        from . import library  # noqa: F401  (registers posematcher::topk_prune)
+        from . import library
 
-        idx = torch.ops.posematcher.topk_prune(score.detach().contiguous(), k)
+        idx = library.call("topk_prune", score.detach().contiguous(), k)
         return (idx, *_gather(idx, tensors))
     return topk_prune_ref(score, keep, *tensors)

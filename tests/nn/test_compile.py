@@ -104,3 +104,12 @@ class TestCompile:
         want = model(*_inputs())
         torch.testing.assert_close(got[0], want[0])
         assert torch.equal(got[3], want[3])
+
+
+class TestCompiledErrors:
+    def test_nan_score_raises_when_compiled(self):
+        torch._dynamo.reset()
+        f = torch.compile(lambda s: TopKPrune(2)(s)[0], fullgraph=True, backend="eager")
+        assert f(torch.tensor([[0.0, 2.0, 1.0]])).tolist() == [[1, 2]]
+        with pytest.raises(ValueError, match="NaN"):
+            f(torch.tensor([[0.0, float("nan"), 1.0]]))
