@@ -84,10 +84,11 @@ def topk_prune_impl(score, k):
     return _t(require_core().topk_prune(_np(score), k, torch.get_num_threads()))
 
 
-def call(name: str, *args):
-    """``torch.ops.posematcher.<name>(*args)`` while ``torch.compile`` traces, else its implementation directly
-    (the same function the op runs)."""
-    if torch.compiler.is_compiling():
+def call(name: str, *args, op: bool = False):
+    """``torch.ops.posematcher.<name>(*args)`` while ``torch.compile`` traces (or with ``op=True``: inside the ops'
+    registered autograd, which AOT autograd may trace with fake tensors), else its implementation directly (the
+    same function the op runs)."""
+    if op or torch.compiler.is_compiling():
         return getattr(torch.ops.posematcher, name)(*args)
     return _IMPLS[name](*args)
 
@@ -174,19 +175,19 @@ if HAS_CORE:
         return score.new_empty(score.shape[0], k, dtype=torch.int64)
 
 
-def linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps):
+def linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, eps, op: bool = False):
     """``(dq, dk, dv)`` through ``posematcher::linear_attention_backward`` (shared by the autograd.Function and
     the op's registered autograd)."""
-    return call("linear_attention_backward", q, k, v, q_mask, kv_mask, out, kv, grad_out.contiguous(), eps)
+    return call("linear_attention_backward", q, k, v, q_mask, kv_mask, out, kv, grad_out.contiguous(), eps, op=op)
 
 
-def io_attention_backward(saved, kv_i, kv_o, grads, eps):
+def io_attention_backward(saved, kv_i, kv_o, grads, eps, op: bool = False):
     """The six input gradients through ``posematcher::io_attention_backward`` (None when no output is used);
     ``saved`` = the 8 inputs and the 4 outputs."""
     if all(g is None for g in grads):
         return (None,) * 6
     gs = [None if g is None else g.contiguous() for g in grads]
-    return call("io_attention_backward", *saved, kv_i, kv_o, *gs, eps)
+    return call("io_attention_backward", *saved, kv_i, kv_o, *gs, eps, op=op)
 
 
 if HAS_CORE:
@@ -197,7 +198,8 @@ if HAS_CORE:
 
     def _la_backward(ctx, grad_out, grad_kv):
         q, k, v, q_mask, kv_mask, out, kv = ctx.saved_tensors
-        return (*linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, ctx.eps), None, None, None)
+        d = linear_attention_backward(q, k, v, q_mask, kv_mask, out, kv, grad_out, ctx.eps, op=True)
+        return (*d, None, None, None)
 
     _linear_attention.register_autograd(_la_backward, setup_context=_la_setup)
 
@@ -208,7 +210,7 @@ if HAS_CORE:
 
     def _io_backward(ctx, *grads):
         saved = ctx.saved_tensors
-        d = io_attention_backward(saved[:12], saved[12], saved[13], grads[:4], ctx.eps)
+        d = io_attention_backward(saved[:12], saved[12], saved[13], grads[:4], ctx.eps, op=True)
         return (*d, None, None, None)
 
     _io_attention.register_autograd(_io_backward, setup_context=_io_setup)
