@@ -3,8 +3,9 @@ d_model 256, 8 heads) with kornia's own ``LinearAttention`` (reference) vs ``pos
 swapped in (kernel), inference (``torch.inference_mode``), batch 1, float32, random weights (same for both).
 
 Token counts are the 1/8-resolution grids of LoFTR inputs: 480 x 640 -> 4800, 240 x 320 -> 1200,
-160 x 240 -> 600, 120 x 160 -> 300 tokens per image.  The error column is the max abs difference of the two transformed feature maps.
-Quick mode: 300 tokens (120 x 160 images) only.  Needs kornia (``pip install kornia``); without it the module returns no cases.
+160 x 240 -> 600, 120 x 160 -> 300 tokens per image.  The error column is the max abs difference of the two
+transformed feature maps.  Quick mode: 300 tokens (120 x 160 images) only.  Needs kornia (``pip install kornia``);
+without it the module returns no cases.
 """
 from __future__ import annotations
 
