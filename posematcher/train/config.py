@@ -258,8 +258,9 @@ class TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Two CPU cores: batch 4 at 192 px with 512 points per template; 10 epochs; warm-up still 10 % of the steps;
-    # bf16 autocast on AMX with a channels-last model (1.85x the fp32 samples per CPU-second, the same loss curve
-    # over 80 steps: bench/train_throughput.py) and one DataLoader worker decoding the cached renders.
+    # bf16 autocast on AMX with a channels-last model (with the C++ kernels 3.5 vs 1.45 samples per CPU-second in
+    # fp32 at 1 thread; the same loss curve as fp32 over 80 steps; bench/train_throughput.py) and one DataLoader
+    # worker decoding the cached renders.
     "cpu_small": TrainConfig(model="cpu_small", epochs=10, crop=192, points_per_template=512, batch_size=4,
                              precision="bf16", channels_last=True, num_workers=1, val_max_samples=64,
                              val_batch_size=4,
