@@ -48,9 +48,13 @@ def _make(L: int):
 
 
 def cases(quick: bool) -> list[Case]:
+    # Not in --quick: importing kornia in four subprocesses costs ~20 s of the 2-minute quick budget that the
+    # kernels' own cases need (tests/nn checks the same swap for parity).
+    if quick:
+        return []
     if not _have_kornia():
         print("bm_loftr_attention: kornia is not installed (pip install kornia); no cases")
         return []
-    sizes = [300] if quick else [600, 1200, 4800]
+    sizes = [300, 1200, 4800]
     return [Case("loftr_coarse_transformer", f"L=S={L}", _make(L), tol=1e-4, extra={"L": L, "C": 256})
             for L in sizes]
