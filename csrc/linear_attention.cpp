@@ -282,13 +282,20 @@ struct NormalizeRow {  // row = [num_0 | num_1 | z_0 z_1 0..]: out_a[i] = num_a 
   void row(int64_t i, const Packet<T>* acc) const {
     using namespace Eigen::internal;
     using P = Packet<T>;
-    if (pf)
-      for (int64_t o = 0; o < pf_per_row; o += 64) __builtin_prefetch(pf + i * pf_per_row + o, 0, 3);
+    // Locals: the packet stores may alias anything, members would be reloaded after each one.
+    const char* pf_ = pf;
+    const int64_t pf_row_ = pf_per_row, os_ = os;
+    const int na = n_attn, np = npa;
+    const bool st = stream;
+    T* const out_[2] = {out[0], out[1]};
+    if (pf_)
+      for (int64_t o = 0; o < pf_row_; o += 64) __builtin_prefetch(pf_ + i * pf_row_ + o, 0, 3);
     T z[kPacket<T>];
     pstoreu(z, padd(acc[NP - 1], pset1<P>(eps)));
-    for (int a = 0; a < n_attn; ++a) {
-      const P inv = pset1<P>(scale[i] / z[a]);
-      for (int p = 0; p < npa; ++p) store(out[a] + i * os + p * kPacket<T>, pmul(acc[a * npa + p], inv), stream);
+    const T sc = scale[i];
+    for (int a = 0; a < na; ++a) {
+      const P inv = pset1<P>(sc / z[a]);
+      for (int p = 0; p < np; ++p) store(out_[a] + i * os_ + p * kPacket<T>, pmul(acc[a * np + p], inv), st);
     }
   }
 };

@@ -10,7 +10,9 @@ Masked queries give zero rows; masked keys/values do not contribute.
 The C++ path (``posematcher._core``, csrc/linear_attention.h) runs for CPU float32/float64 tensors: forward and
 backward kernels behind :class:`torch.autograd.Function` s (first-order gradients only; double backward raises).
 Each forward saves the small per-head ``[KV | Ksum]`` matrix ``[B, H, D, Dv + 1]`` and its outputs; the
-backward recomputes phi(q), phi(k) from the inputs.
+backward recomputes phi(q), phi(k) from the inputs.  It uses ``torch.get_num_threads()`` threads, and its
+results do not depend on that number.  Unlike the torch path, which propagates them, NaN/Inf in the inputs (or
+in the output gradients, in the backward) raise ``ValueError`` on the C++ path.
 """
 from __future__ import annotations
 
