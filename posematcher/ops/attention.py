@@ -14,7 +14,9 @@ raises).  Under ``torch.compile`` the wrappers call the custom op directly (Dyna
 autograd.Function given one tensor twice, as in self-attention); its registered autograd calls the same backward
 helper as the Function.
 Each forward saves the small per-head ``[KV | Ksum]`` matrix ``[B, H, D, Dv + 1]`` and its outputs; the
-backward recomputes phi(q), phi(k) from the inputs.
+backward recomputes phi(q), phi(k) from the inputs.  It uses ``torch.get_num_threads()`` threads, and its
+results do not depend on that number.  Unlike the torch path, which propagates them, NaN/Inf in the inputs (or
+in the output gradients, in the backward) raise ``ValueError`` on the C++ path.
 """
 from __future__ import annotations
 
