@@ -51,7 +51,7 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="img", disable=not enabled, dynamic_ncols=True)
 
 
-def _place(diameter: float, K: np.ndarray, span_px: float, size: tuple[int, int],
+def place_object(diameter: float, K: np.ndarray, span_px: float, size: tuple[int, int],
            rng: np.random.Generator | None, margin: float = 0.5) -> np.ndarray:
     """Translation putting the object (diameter spanning ``span_px``) at a random image position such that a
     disc of radius ``margin * span_px`` around its centre stays inside the image (centred when rng is None)."""
@@ -124,7 +124,7 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
             base_roll = rng.uniform(0.0, 360.0)
             for im_id, d in enumerate(dirs):
                 R, _ = look_at(d, 1.0, inplane_deg=base_roll + rng.uniform(-inplane_jitter_deg, inplane_jitter_deg))
-                t = _place(obj.diameter, K, rng.uniform(*span_px), (W, H), rng, margin=0.35)
+                t = place_object(obj.diameter, K, rng.uniform(*span_px), (W, H), rng, margin=0.35)
                 r = renderer.render(obj, K, R, t, random_light(rng), bg.sample(rng, H, W))
                 if rng.random() < 0.05:
                     bg.add(r.rgb)
@@ -191,7 +191,7 @@ def make_hope_benchmark(out: str | Path, *, seed: int = 2023, n_refs: int = 200,
             train.write_models([obj], [obj_id])
             for im_id, d in enumerate(dirs):          # references: plain background, fixed light, centred
                 R, _ = look_at(d, 1.0)
-                t = _place(obj.diameter, K, ref_span_px, (W, H), None)
+                t = place_object(obj.diameter, K, ref_span_px, (W, H), None)
                 r = renderer.render(obj, K, R, t, Light(), background=(0, 0, 0))
                 train.add_frame(obj_id, im_id, r.rgb, r.depth, K, [(obj_id, R, t, r.mask)])
                 bar.update(1)
@@ -199,7 +199,7 @@ def make_hope_benchmark(out: str | Path, *, seed: int = 2023, n_refs: int = 200,
             rng = np.random.default_rng([seed, obj_id])
             for im_id in range(n_queries):              # queries: uniform rotation, 80-240 px, random bg/light
                 R = random_rotation(rng)
-                t = _place(obj.diameter, K, rng.uniform(*span_px), (W, H), rng, margin=0.5)
+                t = place_object(obj.diameter, K, rng.uniform(*span_px), (W, H), rng, margin=0.5)
                 r = renderer.render(obj, K, R, t, random_light(rng), bg.sample(rng, H, W))
                 test.add_frame(obj_id, im_id, r.rgb, r.depth, K, [(obj_id, R, t, r.mask)])
                 targets.append({"im_id": im_id, "inst_count": 1, "obj_id": obj_id, "scene_id": obj_id})

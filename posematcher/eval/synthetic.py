@@ -22,23 +22,11 @@ from ..data.bop import BopWriter, mask_bbox, write_detections, write_json
 from ..data.geometry import fibonacci_sphere, look_at, random_rotation
 from ..data.objects import ObjectModel
 from ..data.procedural import textured_box
-from ..data.three_view import distance_for_span
+from ..data.generate import place_object
 
 __all__ = ["textured_box", "make_synthetic_benchmark", "DETECTIONS_NAME"]
 
 DETECTIONS_NAME = "detections_gt-jitter.json"
-
-
-def _place(diameter: float, K: np.ndarray, span_px: float, size: tuple[int, int], rng, margin: float) -> np.ndarray:
-    W, H = size
-    z = distance_for_span(diameter, 0.5 * (K[0, 0] + K[1, 1]), span_px)
-    r = margin * span_px
-    if rng is None:
-        u, v = K[0, 2], K[1, 2]
-    else:
-        u = rng.uniform(min(r, W / 2), max(W - r, W / 2))
-        v = rng.uniform(min(r, H / 2), max(H - r, H / 2))
-    return z * (np.linalg.inv(K) @ np.array([u, v, 1.0]))
 
 
 def make_synthetic_benchmark(objects: Sequence[ObjectModel], out: str | Path, *, n_refs: int = 60,
@@ -81,7 +69,7 @@ def make_synthetic_benchmark(objects: Sequence[ObjectModel], out: str | Path, *,
             train.write_models([obj], [oid])
             for im_id, d in enumerate(dirs):
                 R, _ = look_at(d, 1.0)
-                t = _place(obj.diameter, K, ref_span, (W, H), None, 0.5)
+                t = place_object(obj.diameter, K, ref_span, (W, H), None, 0.5)
                 r = renderer.render(obj, K, R, t, Light(), background=(0, 0, 0))
                 train.add_frame(oid, im_id, r.rgb, r.depth, K, [(oid, R, t, r.mask)])
                 bar.update(1)
@@ -89,7 +77,7 @@ def make_synthetic_benchmark(objects: Sequence[ObjectModel], out: str | Path, *,
             rng = np.random.default_rng([seed, oid])
             for im_id in range(n_queries):
                 R = random_rotation(rng)
-                t = _place(obj.diameter, K, rng.uniform(*q_span), (W, H), rng, 0.5)
+                t = place_object(obj.diameter, K, rng.uniform(*q_span), (W, H), rng, 0.5)
                 light = random_light(rng)
                 back = bg.sample(rng, H, W) if backgrounds else (0, 0, 0)
                 r = renderer.render(obj, K, R, t, light, back)
