@@ -95,7 +95,7 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
     """Builds the model, loss and data of ``cfg`` and trains (this process's part under torchrun); see
     :meth:`Trainer.fit` for ``resume``, ``time_limit_s`` and ``stop_at_step``."""
     from ..model import build_model
-    from .losses import PoseMatcherLoss
+    from .losses import LossConfig, PoseMatcherLoss
     from .validate import validate_posematcher
 
     info = init_distributed(cfg.device)
@@ -110,7 +110,7 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
             return validate_posematcher(m, batches, device, points, cfg.pnp_reproj_px, cfg.pnp_iterations,
                                         autocast_dtype=autocast_dtype)
 
-        trainer = Trainer(cfg, model, train_set, PoseMatcherLoss(), val_set=val_set, validate_fn=validate_fn,
+        trainer = Trainer(cfg, model, train_set, PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight)), val_set=val_set, validate_fn=validate_fn,
                           dist=info)
         result = trainer.fit(resume=resume, time_limit_s=time_limit_s, stop_at_step=stop_at_step)
         result["rank"] = info.rank

@@ -73,6 +73,8 @@ class TrainConfig:
         warmup: linear warm-up length as a fraction of the total steps (paper: 5 of 50 epochs = 0.1).
         min_lr_ratio: the cosine ends at ``min_lr_ratio * peak lr``.
         grad_clip: clip the global gradient 2-norm to this value (0 = no clipping).
+        refine_weight: alpha of the loss ``Lc + Lf + alpha (Lz + L2d)`` (paper: 100; see
+            :class:`posematcher.train.losses.LossConfig`).
         seed: seeds parameters, sampling order and every sample's augmentation.
         precision: ``"fp32"`` or ``"bf16"`` (autocast of the forward pass; losses and the optimiser stay fp32).
         channels_last: model and images in channels-last memory format (CPU convolutions).
@@ -111,6 +113,7 @@ class TrainConfig:
     warmup: float = 0.1
     min_lr_ratio: float = 0.0
     grad_clip: float = 10.0
+    refine_weight: float = 100.0
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = False
@@ -151,6 +154,7 @@ class TrainConfig:
         _float("warmup", self.warmup, 0.0, 1.0)
         _float("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         _float("grad_clip", self.grad_clip, 0.0)
+        _float("refine_weight", self.refine_weight, 0.0)
         _float("ckpt_minutes", self.ckpt_minutes, 0.0)
         _float("val_fraction", self.val_fraction, 0.0, 0.9)
         _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
