@@ -14,11 +14,12 @@ import numpy as np
 import torch
 
 from .config import TrainConfig
+from .losses import LossConfig, PoseMatcherLoss
 from .distributed import init_distributed, shutdown_distributed
 from .sampler import QueriesPerObject
 from .trainer import Trainer
 
-__all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "train_from_config"]
+__all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "build_loss", "train_from_config"]
 
 
 def split_objects(obj_ids: list[int], val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
@@ -90,12 +91,16 @@ def build_datasets(cfg: TrainConfig) -> tuple[Any, Any, ModelPoints | None]:
     return train_set, val_set, points
 
 
+def build_loss(cfg: TrainConfig) -> PoseMatcherLoss:
+    """The run's loss: :class:`PoseMatcherLoss` with ``alpha = cfg.refine_weight`` (other weights: LoFTR's)."""
+    return PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight))
+
+
 def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: float | None = None,
                       stop_at_step: int | None = None) -> dict[str, Any]:
     """Builds the model, loss and data of ``cfg`` and trains (this process's part under torchrun); see
     :meth:`Trainer.fit` for ``resume``, ``time_limit_s`` and ``stop_at_step``."""
     from ..model import build_model
-    from .losses import LossConfig, PoseMatcherLoss
     from .validate import validate_posematcher
 
     info = init_distributed(cfg.device)
@@ -110,7 +115,7 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
             return validate_posematcher(m, batches, device, points, cfg.pnp_reproj_px, cfg.pnp_iterations,
                                         autocast_dtype=autocast_dtype)
 
-        trainer = Trainer(cfg, model, train_set, PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight)), val_set=val_set, validate_fn=validate_fn,
+        trainer = Trainer(cfg, model, train_set, build_loss(cfg), val_set=val_set, validate_fn=validate_fn,
                           dist=info)
         result = trainer.fit(resume=resume, time_limit_s=time_limit_s, stop_at_step=stop_at_step)
         result["rank"] = info.rank

@@ -16,3 +16,12 @@ class TestSplitObjects:
     def test_edge_cases(self, ids, frac, n_val):
         tr, va = split_objects(ids, frac)
         assert len(va) == n_val and len(tr) == len(ids) - n_val and tr  # always something to train on
+
+
+class TestBuildLoss:
+    def test_refine_weight_reaches_the_loss(self):
+        from posematcher.train import TrainConfig
+        from posematcher.train.build import build_loss
+
+        assert build_loss(TrainConfig()).config.refine_weight == 100.0
+        assert build_loss(TrainConfig(refine_weight=10.0)).config.refine_weight == 10.0

@@ -35,7 +35,7 @@ class TestTrainConfig:
 
     @pytest.mark.parametrize("kw", [{"batch_size": 0}, {"crop": 100}, {"precision": "fp16"}, {"warmup": 2.0},
                                     {"lr": 0.0}, {"betas": (0.9,)}, {"device": "tpu"}, {"epochs": 1.5},
-                                    {"grad_clip": float("nan")}])
+                                    {"grad_clip": float("nan")}, {"refine_weight": -1.0}])
     def test_invalid_values(self, kw):
         with pytest.raises(ValueError):
             TrainConfig(**kw)
