@@ -118,7 +118,8 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
                                 progress=False)
         log(f"sift: ADD(-S)@0.1d = {100 * sift_summary['mean']['add_s_01d']:.1f} %")
     secs = time.perf_counter() - t0
-    log(f"visualisations: {viz}/ ({len(list(viz.glob('*.png')))} PNGs); tables and plots: {out / 'eval'}/ "
-        f"(results.md, accuracy_curves.png); total {secs:.0f} s")
+    viz = viz.resolve()
+    log(f"visualisations: {viz}/ ({len(list(viz.glob('*.png')))} PNGs); tables and plots: "
+        f"{(out / 'eval').resolve()}/ (results.md, accuracy_curves.png); total {secs:.0f} s")
     return {"summary": summary, "sift_summary": sift_summary, "viz_dir": str(viz), "seconds": secs,
             "object": obj.name, "weights": None if path is None else str(path)}

@@ -1,5 +1,6 @@
 """Small one-shot benchmarks from any objects, in the BOP layout of ``posematcher make-benchmark`` (for the demo,
-the tests and quick experiments).  The demo's object is :func:`posematcher.data.procedural.textured_box`.
+the tests and quick experiments).  The demo renders its object (by default the HOPE milk scan; ``--object box`` is
+:func:`posematcher.data.procedural.textured_box`, which the tests use) with :func:`make_synthetic_benchmark`.
 
 ``train`` = reference views on a Fibonacci sphere (black background, fixed light, centred), ``test`` = queries
 with a uniformly random rotation, random size, position, light and background (procedural backgrounds only, so

@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parents[2]
 class TestDemo:
     def test_small_demo_loads_the_shipped_weights_without_a_flag(self, gl, tiny_weights, tmp_path, monkeypatch):
         monkeypatch.setattr(W, "DEFAULT_WEIGHTS", tiny_weights)       # as if posematcher/weights/ held the file
+        monkeypatch.chdir(tmp_path)
         lines: list[str] = []
-        r = run_demo(tmp_path / "demo", object_name="box", refs=8, queries=3, points=128, size=(160, 120),
+        r = run_demo("demo", object_name="box", refs=8, queries=3, points=128, size=(160, 120),
                      progress=False, log=lines.append)
         text = "\n".join(lines)
         assert r["weights"] == str(tiny_weights) and f"(weights: {tiny_weights})" in text
@@ -33,7 +34,7 @@ class TestDemo:
         assert all(re.search(r"ADD +(\d+\.\d mm = \d\.\d{3} d|inf \(no pose: .+\))", q) for q in queries), queries
         assert re.search(r"posematcher: ADD\(-S\)@0\.1d = \d+\.\d % of 3 queries", text)
         assert re.search(r"sift: ADD\(-S\)@0\.1d = \d+\.\d %", text)
-        assert f"visualisations: {tmp_path / 'demo' / 'viz'}/ (3 PNGs)" in text
+        assert f"visualisations: {(tmp_path / 'demo' / 'viz').resolve()}/ (3 PNGs)" in text   # absolute path
         assert r["summary"]["n_queries"] == 3 and r["sift_summary"]["n_queries"] == 3
         assert (tmp_path / "demo" / "eval" / "results.md").is_file()
         assert (tmp_path / "demo" / "data" / "train" / "000001" / "rgb" / "000007.png").is_file()
