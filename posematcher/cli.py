@@ -387,6 +387,8 @@ def add_evaluate(sub) -> None:
     p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="template keypoint sampling")
     p.add_argument("--prune", type=float, default=None,
                    help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")
+    p.add_argument("--match-threshold", type=float, default=None,
+                   help="coarse match confidence threshold in [0, 1) (default: the network's, 0.1)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d",
                    help="3d: PnP + 3D refinement (default); 2d: PnP on the 2D fine matcher's keypoints; none")
     p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
@@ -410,6 +412,7 @@ def _run_evaluate(args) -> int:
                      objects=args.objects, max_queries=args.max_queries, detections=args.detections,
                      weights=args.weights, use_kernels=not args.no_kernels, template_points=args.points,
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
+                     match_threshold=args.match_threshold,
                      refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)

@@ -53,6 +53,7 @@ class EvalConfig:
     sampling: str = "uniform"
     template_crop: int = 256
     prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
+    match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's, 0.1)
     refine: str = "3d"
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
@@ -68,6 +69,8 @@ class EvalConfig:
             raise ValueError(f"method: expected one of {METHODS}, got {self.method!r}")
         if self.prune is not None and not 0 <= self.prune < 100:
             raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
+        if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
+            raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
         if self.max_queries is not None and self.max_queries < 1:
@@ -85,6 +88,8 @@ def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:
         ov.setdefault("transformer", {})["prune_keep"] = (round(1.0 - cfg.prune / 100.0, 6),) * (n_layers - 1)
     if cfg.layer is not None:
         ov.setdefault("transformer", {})["layer_type"] = cfg.layer
+    if cfg.match_threshold is not None:
+        ov["coarse"] = {"threshold": float(cfg.match_threshold)}
     if cfg.grayscale:
         ov["backbone"] = {"grayscale": True}
     if cfg.refine == "2d":

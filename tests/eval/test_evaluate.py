@@ -79,6 +79,17 @@ class TestPoseMatcher:
         evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template_points=128), progress=False)
         assert Template.load(tmp_path / "templates" / "obj_000001.safetensors").num_points == 128
 
+    def test_match_threshold_overrides_the_network(self, tiny_bop, tiny_weights, tmp_path):
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=1,
+                         template_points=128, match_threshold=0.0, crop_size=64, template_crop=64)
+        evaluate(tiny_bop, tmp_path, cfg, progress=False)
+        run = json.loads((tmp_path / "run.json").read_text())
+        assert run["network_overrides"] == {"coarse": {"threshold": 0.0}}
+        assert run["network"]["coarse"]["threshold"] == 0.0
+        # threshold 0 keeps every mutual nearest neighbour: some matches even with the tiny weights
+        q = (tmp_path / "queries.csv").read_text().splitlines()
+        assert int(q[1].split(",")[q[0].split(",").index("n_matches")]) > 0
+
     def test_architecture_flags_need_matching_weights(self, tiny_bop, tiny_weights, tmp_path):
         for kw in ({"grayscale": True}, {"layer": "onepose"}):
             with pytest.raises(ValueError, match="trained that way"):
@@ -91,6 +102,7 @@ class TestErrors:
                                            (["--objects", "banana"], "neither an object id"),
                                            (["--split", "val"], "no split"),
                                            (["--prune", "120"], "prune"),
+                                           (["--match-threshold", "1.5"], "match_threshold"),
                                            (["--detections", "missing.json"], "missing")])
     def test_one_line_exit_2(self, tiny_bop, tmp_path, capsys, extra, msg):
         rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(tmp_path),
