@@ -67,7 +67,8 @@ class PoseMatcher(nn.Module):
     * either ``template_images [B, T, 3, Ht, Wt]``, ``template_kpts [B, T, Mt, 2]`` (pixels),
       ``template_pts3d [B, T, Mt, 3]`` (mm), optional ``template_mask [B, T, Mt]`` bool (then ``M = T * Mt``),
     * or precomputed ``obj_feat_c [B, M, Cc]``, ``obj_feat_f [B, M, Cf]`` (needed by the fine matcher and the
-      refiner), ``obj_pts3d [B, M, 3]``, optional ``obj_mask [B, M]`` bool.
+      refiner), ``obj_pts3d [B, M, 3]``, optional ``obj_mask [B, M]`` bool, and optionally ``obj_cache``: their
+      :meth:`encode_object` (eval mode; skips the object side's query-independent work, same outputs).
     * training options: ``gt_match`` int64 ``[B, Nc]`` (``transformer.prune_keep_gt``, the fine matcher's
       ground-truth padding and ``refiner.pad_gt``), ``gt_visible [B, M]`` (refiner padding);
       ``K [B, 3, 3]``, ``R_init [B, 3, 3]``, ``t_init [B, 3]``: run the 3D refinement in ``forward`` (ignored
@@ -227,6 +228,8 @@ class PoseMatcher(nn.Module):
         has_o = any(data.get(k) is not None for k in _OBJ_KEYS)
         if has_t and has_o:
             raise ValueError("data: expected either template_* keys or precomputed obj_* keys, got both")
+        if data.get("obj_cache") is not None and not has_o:
+            raise ValueError("obj_cache: given without the precomputed obj_* keys it was encoded from")
         out: dict[str, Any] = {"image": image}
         if has_t:
             for k in ("template_images", "template_kpts", "template_pts3d"):
@@ -276,6 +279,8 @@ class PoseMatcher(nn.Module):
                 om = _tensor(data, "obj_mask", "[B, M]", 2, "bool")
                 _expect("obj_mask", om, (B, M), "[B, M]")
             out.update(feat_c_o=fc, feat_f_o=ff, pts3d=pts, mask=om, mask_key="obj_mask")
+            if data.get("obj_cache") is not None:
+                out["obj_cache"] = self._check_cache(data["obj_cache"], data)
         else:
             raise ValueError("data: expected template_images/template_kpts/template_pts3d or precomputed "
                              "obj_feat_c/obj_feat_f/obj_pts3d keys, got neither")
@@ -311,6 +316,93 @@ class PoseMatcher(nn.Module):
             _expect(k, _tensor(d, k, shape, len(want)), want, shape)
         return K, R_init, t_init
 
+    # ---- object cache --------------------------------------------------------------------------------------
+    def encode_object(self, data: Mapping[str, Any]) -> dict:
+        """The query-independent part of :meth:`forward` for a precomputed object, to compute once per template.
+
+        Args:
+            data: ``obj_feat_c [B, M, Cc]``, ``obj_pts3d [B, M, 3]``, optional ``obj_mask [B, M]`` (as for
+                :meth:`forward`; other keys are ignored).
+
+        Returns:
+            The cache to pass as ``data["obj_cache"]`` to :meth:`forward` with the *same* ``obj_*`` tensors: the
+            3D position encoding of the points and, for IO-Layers, the first layer's object-side Q/K/V,
+            self-attention and the terms of its update that depend only on the object
+            (:meth:`IOLayer.prepare_object`).  Eval mode only.  :meth:`forward` in eval mode computes the same
+            cache itself when none is given, so the outputs are identical with and without it; a cache of other
+            tensors, of changed weights or of the other ``use_kernels`` setting is a ValueError.  Run it under
+            ``torch.inference_mode()`` (and under the same autocast setting as the queries).
+
+        Example:
+            >>> from posematcher.model import build_model
+            >>> model = build_model("cpu_small").eval()
+            >>> obj = {"obj_feat_c": torch.randn(1, 100, 96), "obj_feat_f": torch.randn(1, 100, 32),
+            ...        "obj_pts3d": torch.randn(1, 100, 3) * 50}
+            >>> img = torch.rand(1, 3, 64, 64)
+            >>> with torch.inference_mode():
+            ...     cache = model.encode_object(obj)
+            ...     a, b = model({"image": img, **obj, "obj_cache": cache}), model({"image": img, **obj})
+            >>> torch.equal(a["match_conf"], b["match_conf"]), model.cache_is_current(cache)
+            (True, True)
+        """
+        if self.training:
+            raise ValueError("encode_object: the object cache is for inference (call model.eval() first)")
+        if not isinstance(data, Mapping):
+            raise TypeError(f"data: expected a dict with obj_feat_c, obj_pts3d, obj_mask, got {type(data).__name__}")
+        for k in ("obj_feat_c", "obj_pts3d"):
+            if data.get(k) is None:
+                raise ValueError(f"{k}: missing key (encode_object needs the precomputed obj_feat_c, obj_pts3d)")
+        cc = self.config.backbone.coarse_dim
+        fc = _tensor(data, "obj_feat_c", "[B, M, Cc]", 3)
+        _expect("obj_feat_c", fc, (None, None, cc), "[B, M, Cc]")
+        B, M = fc.shape[:2]
+        if M == 0:
+            raise ValueError(f"obj_feat_c: empty point cloud (M = 0) in {list(fc.shape)}")
+        pts = _tensor(data, "obj_pts3d", "[B, M, 3]", 3)
+        _expect("obj_pts3d", pts, (B, M, 3), "[B, M, 3]")
+        om = None
+        if data.get("obj_mask") is not None:
+            om = _tensor(data, "obj_mask", "[B, M]", 2, "bool")
+            _expect("obj_mask", om, (B, M), "[B, M]")
+        mask = torch.ones(B, M, dtype=torch.bool, device=fc.device) if om is None else om
+        dev = fc.device.type  # forward encodes the points in the query features' dtype
+        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else self.pe3d.mlp[0].weight.dtype
+        cache = self._encode_object(fc.to(dt), pts, mask)
+        cache["source"] = (data["obj_feat_c"], data["obj_pts3d"], data.get("obj_mask"))
+        return cache
+
+    def cache_is_current(self, cache: Mapping[str, Any]) -> bool:
+        """Whether an :meth:`encode_object` cache still fits this model (same weights and ``use_kernels``)."""
+        return isinstance(cache, Mapping) and cache.get("key") == self._cache_key()
+
+    def _cache_key(self) -> tuple:
+        """Identifies the weights (their in-place version counters) and backend an object cache depends on."""
+        mods = [self.pe3d] + ([self.layers[0]] if isinstance(self.layers[0], IOLayer) else [])
+        return (id(self), self.backend, tuple(p._version for m in mods for p in m.parameters()))
+
+    def _encode_object(self, obj_c: torch.Tensor, pts: torch.Tensor, mask: torch.Tensor) -> dict:
+        x_o = self.pe3d(obj_c, pts, mask)
+        first = self.layers[0]
+        mo = None if bool(mask.all()) else mask
+        layer0 = first.prepare_object(x_o, mo) if isinstance(first, IOLayer) else None
+        return {"x_o": x_o, "layer0": layer0, "key": self._cache_key(), "source": None}
+
+    def _check_cache(self, cache: Any, data: Mapping) -> dict:
+        if not isinstance(cache, dict) or "key" not in cache or "x_o" not in cache:
+            raise TypeError(f"obj_cache: expected the dict returned by PoseMatcher.encode_object, got "
+                            f"{type(cache).__name__}")
+        if self.training:
+            raise ValueError("obj_cache: the object cache is for inference (model.eval()), not training")
+        src = cache["source"]
+        if src is None or any(a is not b for a, b in zip(src, (data.get("obj_feat_c"), data.get("obj_pts3d"),
+                                                                 data.get("obj_mask")))):
+            raise ValueError("obj_cache: encoded from other obj_feat_c / obj_pts3d / obj_mask tensors than this "
+                             "batch's (pass the same tensors to encode_object and forward)")
+        if not self.cache_is_current(cache):
+            raise ValueError("obj_cache: stale (encoded by another model, before its weights changed or with the "
+                             "other use_kernels setting); encode the object again")
+        return cache
+
     # ---- forward -------------------------------------------------------------------------------------------
     def forward(self, data: Mapping[str, Any], dense: bool | None = None) -> dict:
         inp = self._parse(data)
@@ -340,7 +432,19 @@ class PoseMatcher(nn.Module):
         stride = H // hc
 
         x_i = self.pe2d(feat_c).flatten(2).transpose(1, 2)  # [B, Nc, Cc]
-        x_o = self.pe3d(obj_c.to(x_i.dtype), pts, mask)
+        # eval: the query-independent object side (3D encoding, first layer's object projections, self-attention
+        # and static update terms) from the cache, or computed here the same way; training: the fused layer
+        prep = None
+        if not self.training:
+            prep = inp.get("obj_cache")
+            if prep is None:
+                prep = self._encode_object(obj_c.to(x_i.dtype), pts, mask)
+            elif prep["x_o"].dtype != x_i.dtype:
+                raise ValueError(f"obj_cache: encoded in {prep['x_o'].dtype}, but this forward runs in {x_i.dtype} "
+                                 f"(encode it under the same autocast setting)")
+            x_o = prep["x_o"]
+        else:
+            x_o = self.pe3d(obj_c.to(x_i.dtype), pts, mask)
 
         gt_match = inp.get("gt_match")
         gt_hit = None
@@ -356,7 +460,10 @@ class PoseMatcher(nn.Module):
         L = len(self.layers)
         for li, layer in enumerate(self.layers):
             mo = None if bool(m_cur.all()) else m_cur  # no mask = the ops' unmasked fast path
-            x_i, x_o = layer(x_i, x_o, None, mo)
+            if li == 0 and prep is not None and prep["layer0"] is not None:
+                x_i, x_o = layer.forward_prepared(x_i, prep["layer0"])
+            else:
+                x_i, x_o = layer(x_i, x_o, None, mo)
             if li == L - 1:
                 break
             score = self.coarse_matcher.obj_score(x_i, x_o, None, mo, dense=dense).float()

@@ -80,6 +80,9 @@ class EstimatorConfig:
         refine: ``"3d"`` (PnP then 3D refinement, the paper's best), ``"2d"`` (PnP on the 2D fine matcher's
             keypoints; the model needs ``fine.enabled``), ``"none"`` (PnP on the coarse matches).
         seed: OpenCV RNG seed for RANSAC.
+        cache_object: compute the template's query-independent network work (3D position encoding, the first
+            IO-Layer's object side: :meth:`PoseMatcher.encode_object`) once and reuse it for every query
+            (same results); False recomputes it per query.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -88,6 +91,7 @@ class EstimatorConfig:
     ransac_confidence: float = 0.999
     refine: str = "3d"
     seed: int = 0
+    cache_object: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -188,6 +192,7 @@ class PoseEstimator:
             raise ValueError("refine: '3d' needs the 3D refiner (network config refiner.enabled = True)")
         self.model = model.eval()
         self._obj = template.to_batch()
+        self._cache: dict | None = None
 
     @property
     def use_kernels(self) -> bool:
@@ -209,7 +214,7 @@ class PoseEstimator:
 
         t0 = time.perf_counter()
         with torch.inference_mode():
-            pred = self.model({"image": x, **self._obj})
+            pred = self.model({"image": x, **self._obj, **self._object_cache()})
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
         pts = pred["match_pts3d"].float().numpy().astype(np.float64)
@@ -219,6 +224,19 @@ class PoseEstimator:
         res = self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
         res.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return res
+
+    def _object_cache(self) -> dict:
+        """``{"obj_cache": ...}`` for the model's forward (built on first use, rebuilt when the model or its
+        weights changed), or ``{}`` when caching is off or the model is not a :class:`PoseMatcher`."""
+        from ..model import PoseMatcher
+
+        m = self.model
+        if not self.config.cache_object or not isinstance(m, PoseMatcher) or m.training:
+            return {}
+        if self._cache is None or not m.cache_is_current(self._cache):
+            with torch.inference_mode():
+                self._cache = m.encode_object(self._obj)
+        return {"obj_cache": self._cache}
 
     def pose_from_matches(self, kpts2d_crop, pts3d, conf, K_crop, A=None, template_idx=None) -> PoseResult:
         """The PnP + result stage on given 2D-3D matches (crop pixels, ``K_crop``; ``A`` maps image pixels to

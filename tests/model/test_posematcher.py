@@ -384,6 +384,94 @@ class TestRefine:
             model.refine(pred, torch.eye(3)[None], torch.eye(3)[None], torch.zeros(1, 3))
 
 
+class TestObjectCache:
+    """encode_object: the query-independent object side computed once; forward with it gives the same outputs."""
+
+    @pytest.mark.parametrize("layer_type", ["io", "onepose"])
+    def test_same_outputs_as_without(self, layer_type):
+        model = tiny(transformer={"layer_type": layer_type}).eval()
+        data = precomputed(model, model_batch(B=2, p_valid=0.7))
+        with torch.inference_mode():
+            cache = model.encode_object(data)
+            a = model(data)
+            b = model({**data, "obj_cache": cache})
+            c = model({**data, "obj_cache": cache, "image": data["image"].flip(-1)})  # another query, same cache
+            d = model({**data, "image": data["image"].flip(-1)})
+            ra = model.refine(a, data["K"], data["R_init"], data["t_init"])
+            rb = model.refine(b, data["K"], data["R_init"], data["t_init"])
+        assert (cache["layer0"] is None) == (layer_type == "onepose")
+        assert a["match_conf"].numel() > 0
+        for x, y in ((a, b), (d, c), (ra, rb)):
+            for k, v in tensors_of(x).items():
+                assert torch.equal(v, y[k]), k
+
+    def test_prepared_first_layer_matches_the_fused_one(self):
+        """Eval mode runs layer 0 as IOLayer.forward_prepared; it agrees with the training-mode fused layer."""
+        model = tiny()
+        data = precomputed(model, model_batch(B=2, p_valid=0.7))
+        with torch.no_grad():
+            obj_c, pts, mask = data["obj_feat_c"], data["obj_pts3d"], data["obj_mask"]
+            x_o = model.pe3d(obj_c, pts, mask)
+            x_i = torch.randn(2, 64, obj_c.shape[-1])
+            layer = model.layers[0]
+            a_i, a_o = layer(x_i, x_o, None, mask)
+            b_i, b_o = layer.forward_prepared(x_i, layer.prepare_object(x_o, mask))
+        torch.testing.assert_close(b_i, a_i, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(b_o[mask], a_o[mask], atol=1e-5, rtol=1e-5)
+
+    def test_kernel_and_torch_caches_agree(self):
+        a = tiny().eval()
+        b = build_model(tiny_model_config(), use_kernels=False).eval()
+        b.load_state_dict(a.state_dict())
+        data = precomputed(a, model_batch(B=2, p_valid=0.7))
+        with torch.inference_mode():
+            oa = a({**data, "obj_cache": a.encode_object(data)})
+            ob = b({**data, "obj_cache": b.encode_object(data)})
+        for k, v in tensors_of(oa).items():
+            torch.testing.assert_close(ob[k], v, atol=1e-4, rtol=1e-4, msg=k)
+
+    def test_stale_or_foreign_cache_is_refused(self):
+        model = tiny().eval()
+        data = precomputed(model, model_batch(B=1))
+        with torch.inference_mode():
+            cache = model.encode_object(data)
+        assert model.cache_is_current(cache)
+        other = {**data, "obj_feat_c": data["obj_feat_c"].clone(), "obj_cache": cache}
+        with pytest.raises(ValueError, match="obj_cache: encoded from other"):
+            model(other)
+        with pytest.raises(ValueError, match="obj_cache: stale"):
+            tiny().eval()({**data, "obj_cache": cache})                      # another model
+        model.use_kernels = False
+        with pytest.raises(ValueError, match="obj_cache: stale"):
+            model({**data, "obj_cache": cache})
+        model.use_kernels = True
+        with torch.no_grad():
+            model.layers[0].object.qkv.weight.mul_(1.01)                    # weights changed in place
+        assert not model.cache_is_current(cache)
+        with pytest.raises(ValueError, match="obj_cache: stale"):
+            model({**data, "obj_cache": cache})
+        model.train()
+        with pytest.raises(ValueError, match="inference"):
+            model({**data, "obj_cache": cache})
+        with pytest.raises(ValueError, match="eval"):
+            model.encode_object(data)
+
+    def test_bad_input(self):
+        model = tiny().eval()
+        batch = model_batch(B=1)
+        data = precomputed(model, batch)
+        with pytest.raises(TypeError, match="obj_cache"):
+            model({**data, "obj_cache": {"x": 1}})
+        with pytest.raises(ValueError, match="obj_cache: given without"):
+            model({**batch, "obj_cache": {"key": None, "x_o": None}})
+        with pytest.raises(ValueError, match="obj_pts3d"):
+            model.encode_object({"obj_feat_c": data["obj_feat_c"]})
+        with pytest.raises(ValueError, match="obj_feat_c"):
+            model.encode_object({**data, "obj_feat_c": data["obj_feat_c"][..., :5]})
+        with pytest.raises(TypeError, match="data"):
+            model.encode_object([1, 2])
+
+
 class TestWeights:
     def test_round_trip(self, tmp_path):
         a = tiny().eval()

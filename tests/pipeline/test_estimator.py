@@ -148,6 +148,43 @@ def _fixed(R, t, n):
     return PnPResult(R, t, np.ones(n, bool), None)
 
 
+class TestObjectCache:
+    def test_cached_and_uncached_give_the_same_pose(self, model, template, monkeypatch):
+        """The template's object side computed once (default) or per query: identical matches and poses,
+        through the 3D refinement (a random network has few mutual matches: a fixed pose stands in for PnP)."""
+        from posematcher.pose import estimator as E
+
+        R, t = random_rotations(1, 3)[0], np.array([5.0, -3.0, 500.0])
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
+        monkeypatch.setattr(E, "MIN_MATCHES", 1)
+        rng = np.random.default_rng(0)
+        cached = PoseEstimator(template, model=model, crop_size=128)
+        plain = PoseEstimator(template, model=model, crop_size=128, cache_object=False)
+        assert cached.config.cache_object and not plain.config.cache_object
+        for _ in range(2):
+            img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+            a, b = cached.estimate(img, K), plain.estimate(img, K)
+            assert a.ok and b.ok and a.n_matches == b.n_matches > 0
+            for k in ("kpts2d", "pts3d", "conf", "inliers", "template_idx"):
+                assert np.array_equal(a.matches[k], b.matches[k]), k
+            assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and not np.array_equal(a.t, t)
+        assert cached._cache is not None and plain._cache is None
+
+    def test_cache_follows_the_weights(self, template):
+        """Weights changed after the first query: the cache is rebuilt (same result as a fresh estimator)."""
+        net = tiny_pose_model()
+        est = PoseEstimator(template, model=net, crop_size=64, refine="none")
+        img = np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        est.estimate(img, K)
+        first = est._cache
+        with torch.no_grad():
+            net.pe3d.mlp[0].weight.mul_(2.0)
+        a = est.estimate(img, K)
+        assert est._cache is not first
+        b = PoseEstimator(template, model=net, crop_size=64, refine="none", cache_object=False).estimate(img, K)
+        assert a.n_matches == b.n_matches and np.array_equal(a.matches["conf"], b.matches["conf"])
+
+
 class TestInputs:
     @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
                                        np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
