@@ -8,10 +8,13 @@ bm_model) and the template is random features on a 100 mm box: PnP sees random m
 and runs all its RANSAC iterations (the worst case for the PnP stage); a fixed pose then stands in for the PnP
 result so that the 3D refinement runs, as it would after a successful PnP with trained weights.
 
-Quick: 4096 points (to keep the quick table short); full: 16384 points.  Per-stage medians (crop, model, pnp,
-refine, total) are printed by running this file directly::
+The template's query-independent network work (EstimatorConfig.cache_object, on by default) is computed once,
+at the first (warm-up) estimate, as a deployed estimator would.
 
-    python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5]
+Quick: 4096 points (to keep the quick table short); full: 16384 points.  Per-stage medians (crop, model, pnp,
+refine, total) are printed by running this file directly (``--precision fp32,bf16`` adds the opt-in bf16 rows)::
+
+    python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5] [--precision fp32]
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from _harness import Case  # noqa: E402
 CROP = 256
 
 
-def _setup(points: int, use_kernels: bool):
+def _setup(points: int, use_kernels: bool, **config):
     import numpy as np
     import torch
 
@@ -50,7 +53,7 @@ def _setup(points: int, use_kernels: bool):
 
     E.solve_pnp = pnp_or_fixed
     est = PoseEstimator(tpl, weights="random", use_kernels=use_kernels, overrides={"coarse": {"threshold": 0.0}},
-                        crop_size=CROP)
+                        crop_size=CROP, **config)
     rng = np.random.default_rng(2)
     image = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
     K = np.array([[572.4, 0.0, 325.3], [0.0, 572.4, 242.0], [0.0, 0.0, 1.0]])
@@ -82,19 +85,21 @@ def cases(quick: bool) -> list[Case]:
                  repeats=5, extra={"points": p, "crop": CROP}) for p in pts]
 
 
-def _stages(points: int, threads: int, repeats: int) -> None:
+def _stages(points: int, threads: int, repeats: int, precisions: list[str]) -> None:
     import statistics
 
     import torch
 
     torch.set_num_threads(threads)
-    for use in (True, False):
-        est, image, K, bbox = _setup(points, use)
-        est.estimate(image, K, bbox)                      # warm-up
-        rows = [est.estimate(image, K, bbox).timings for _ in range(repeats)]
-        med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-        print(f"| {'kernel' if use else 'torch'} | {threads} | {points} | "
-              + " | ".join(f"{med[k]:.1f}" for k in ("crop", "model", "pnp", "refine", "total")) + " |", flush=True)
+    for prec in precisions:
+        for use in (True, False):
+            est, image, K, bbox = _setup(points, use, precision=prec)
+            est.estimate(image, K, bbox)                  # warm-up (also builds the template's object cache)
+            rows = [est.estimate(image, K, bbox).timings for _ in range(repeats)]
+            med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+            print(f"| {'kernel' if use else 'torch'} | {prec} | {threads} | {points} | "
+                  + " | ".join(f"{med[k]:.1f}" for k in ("crop", "model", "pnp", "refine", "total")) + " |",
+                  flush=True)
 
 
 if __name__ == "__main__":
@@ -104,7 +109,9 @@ if __name__ == "__main__":
     ap.add_argument("--points", type=int, default=16384)
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--precision", default="fp32", help="EstimatorConfig.precision values, e.g. fp32,bf16")
     a = ap.parse_args()
-    print("| path | threads | points | crop | model | pnp | refine | total |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| path | precision | threads | points | crop | model | pnp | refine | total |\n"
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for t in (int(x) for x in a.threads.split(",")):
-        _stages(a.points, t, a.repeats)
+        _stages(a.points, t, a.repeats, a.precision.split(","))

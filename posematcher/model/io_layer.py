@@ -10,6 +10,8 @@ from ._utils import run_fp32
 
 __all__ = ["IOLayer"]
 
+_HALF = (torch.bfloat16, torch.float16)
+
 
 class _Branch(nn.Module):
     """One modality's weights: fused Q/K/V projection, merge of (self, cross) messages, MLP, two LayerNorms.
@@ -103,9 +105,9 @@ class IOLayer(nn.Module):
     def prepare_object(self, x_o: torch.Tensor, mask_o: torch.Tensor | None = None) -> dict:
         """The object side's query-independent work, for an object seen by many queries (inference).
 
-        Returns ``{"x", "q", "k", "v", "terms", "mask"}``: the input ``x_o [B, M, C]``, its Q/K/V ``[B, M, H, D]``,
-        the :meth:`_Branch.static_terms` of ``(x_o, self_o)`` with ``self_o`` the object self-attention, and
-        ``mask_o``.  :meth:`forward_prepared` then gives what :meth:`forward` gives, to float rounding (the
+        Returns ``{"x", "q", "k", "v", "terms", "mask"}``: the input ``x_o [B, M, C]``, its Q/K/V ``[B, M, H, D]``
+        (float32 under autocast, as the attention runs), the :meth:`_Branch.static_terms` of ``(x_o, self_o)``
+        with ``self_o`` the object self-attention, and ``mask_o``.  :meth:`forward_prepared` then gives what :meth:`forward` gives, to float rounding (the
         four attentions as separate linear attentions instead of the fused kernel).
 
         Example:
@@ -115,7 +117,8 @@ class IOLayer(nn.Module):
             >>> torch.allclose(b, layer(xi, xo)[1], atol=1e-5)
             True
         """
-        q_o, k_o, v_o = self.object.project(x_o, self.nhead)
+        # kept in float32: the attention ops run in float32 (run_fp32 would cast bf16 ones at every query)
+        q_o, k_o, v_o = (t.float() if t.dtype in _HALF else t for t in self.object.project(x_o, self.nhead))
         self_o = run_fp32(ops.linear_attention, q_o, k_o, v_o, mask_o, mask_o, backend=self.backend)
         return {"x": x_o, "q": q_o, "k": k_o, "v": v_o, "terms": self.object.static_terms(x_o, self_o),
                 "mask": mask_o}

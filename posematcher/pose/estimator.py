@@ -34,9 +34,10 @@ from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
 from .views import check_rgb
 
-__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "check_bbox", "zoom_crop"]
+__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "check_bbox", "zoom_crop"]
 
 REFINE_MODES = ("3d", "2d", "none")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,6 +84,11 @@ class EstimatorConfig:
         cache_object: compute the template's query-independent network work (3D position encoding, the first
             IO-Layer's object side: :meth:`PoseMatcher.encode_object`) once and reuse it for every query
             (same results); False recomputes it per query.
+        precision: ``"fp32"`` (default) or ``"bf16"``: the network (forward, object cache, 3D refinement) under
+            CPU autocast bfloat16, i.e. its convolutions and linear layers in bf16 (fast on CPUs with AMX /
+            AVX512-BF16), while the attention, dual-softmax matching, pruning and the refinement geometry stay
+            float32 (as in autocast training).  Results differ from fp32 (bf16 features: in bench/bm_pipeline.py's
+            random-weights case 67-69 of 69 matches agree); not validated on trained weights yet.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -92,6 +98,7 @@ class EstimatorConfig:
     refine: str = "3d"
     seed: int = 0
     cache_object: bool = True
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -107,6 +114,8 @@ class EstimatorConfig:
             raise ValueError(f"ransac_confidence: expected a value in (0, 1), got {self.ransac_confidence!r}")
         if self.refine not in REFINE_MODES:
             raise ValueError(f"refine: expected one of {REFINE_MODES}, got {self.refine!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
 
 def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -213,7 +222,7 @@ class PoseEstimator:
         tm["crop"] = (time.perf_counter() - t0) * 1e3
 
         t0 = time.perf_counter()
-        with torch.inference_mode():
+        with torch.inference_mode(), self._autocast():
             pred = self.model({"image": x, **self._obj, **self._object_cache()})
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
@@ -225,6 +234,9 @@ class PoseEstimator:
         res.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return res
 
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
+
     def _object_cache(self) -> dict:
         """``{"obj_cache": ...}`` for the model's forward (built on first use, rebuilt when the model or its
         weights changed), or ``{}`` when caching is off or the model is not a :class:`PoseMatcher`."""
@@ -234,7 +246,7 @@ class PoseEstimator:
         if not self.config.cache_object or not isinstance(m, PoseMatcher) or m.training:
             return {}
         if self._cache is None or not m.cache_is_current(self._cache):
-            with torch.inference_mode():
+            with torch.inference_mode(), self._autocast():
                 self._cache = m.encode_object(self._obj)
         return {"obj_cache": self._cache}
 
@@ -276,7 +288,7 @@ class PoseEstimator:
         R, t = p.R, p.t
         t0 = time.perf_counter()
         if pred is not None:
-            with torch.inference_mode():
+            with torch.inference_mode(), self._autocast():
                 r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(R).float()[None],
                                       torch.from_numpy(t).float()[None])
             t_ref = r["t_refined"][0].double().numpy()

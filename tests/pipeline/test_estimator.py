@@ -185,6 +185,49 @@ class TestObjectCache:
         assert a.n_matches == b.n_matches and np.array_equal(a.matches["conf"], b.matches["conf"])
 
 
+class TestPrecision:
+    def test_bf16_runs_the_network_under_autocast(self, model, template, monkeypatch):
+        """precision="bf16": backbone / linear layers in bf16, the attention and matching kernels get float32,
+        the object cache is encoded in bf16; PnP and the 3D refinement still give a finite pose."""
+        from posematcher import ops
+        from posematcher.pose import estimator as E
+
+        seen = {"backbone": set(), "ops": set()}
+        real_bb = model.backbone.forward
+
+        def bb(x):
+            out = real_bb(x)
+            seen["backbone"] |= {o.dtype for o in out}
+            return out
+
+        def spy(fn):
+            def f(*args, **kw):
+                seen["ops"] |= {a.dtype for a in args if isinstance(a, torch.Tensor) and a.is_floating_point()}
+                return fn(*args, **kw)
+            return f
+
+        monkeypatch.setattr(model.backbone, "forward", bb)
+        for name in ("linear_attention", "io_attention", "dual_softmax_match"):
+            monkeypatch.setattr(ops, name, spy(getattr(ops, name)))
+        R, t = random_rotations(1, 3)[0], np.array([5.0, -3.0, 500.0])
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
+        monkeypatch.setattr(E, "MIN_MATCHES", 1)
+        img = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        res = PoseEstimator(template, model=model, crop_size=128, precision="bf16").estimate(img, K)
+        assert seen["backbone"] == {torch.bfloat16} and seen["ops"] == {torch.float32}
+        assert res.ok and res.n_matches > 0 and np.isfinite(res.t).all() and not np.array_equal(res.t, t)
+        assert np.isfinite(res.matches["conf"]).all()
+        seen["backbone"].clear()
+        est = PoseEstimator(template, model=model, crop_size=128)
+        est.estimate(img, K)
+        assert seen["backbone"] == {torch.float32} and est._cache["x_o"].dtype == torch.float32
+
+    def test_bf16_cache_dtype(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64, precision="bf16")
+        est.estimate(np.zeros((64, 64, 3), np.uint8), K)
+        assert est._cache["x_o"].dtype == torch.bfloat16 and est._cache["layer0"]["q"].dtype == torch.float32
+
+
 class TestInputs:
     @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
                                        np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
@@ -207,7 +250,8 @@ class TestInputs:
         b = est.estimate(torch.zeros(3, 64, 64), K)
         assert a.n_matches == b.n_matches
 
-    @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0}])
+    @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
+                                    {"precision": "fp16"}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
