@@ -19,6 +19,7 @@
 #include <initializer_list>
 #include <sstream>
 #include <string>
+#include <type_traits>
 
 #ifdef _OPENMP
 #include <omp.h>
@@ -93,11 +94,16 @@ inline void expect_contiguous(const py::array& a, const char* name) {
 
 template <typename T>
 inline void expect_finite(const py::array& a, const char* name) {
+  // Exponent bits all set <=> Inf or NaN.  An integer OR-reduction over the bit patterns vectorises (a loop of
+  // std::isfinite does not: it ran at ~2 ns an element, ~20 ms of checks per pose estimate); same verdict.
+  using U = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
+  constexpr U kExp = sizeof(T) == 4 ? U(0x7f800000u) : U(0x7ff0000000000000ull);
   const T* p = static_cast<const T*>(a.data());
   const py::ssize_t n = a.size();
-  bool ok = true;
-  for (py::ssize_t i = 0; i < n; ++i) ok &= std::isfinite(p[i]);
-  if (!ok) throw py::value_error(std::string(name) + ": contains NaN or Inf");
+  U bad = 0;
+#pragma omp simd reduction(| : bad)
+  for (py::ssize_t i = 0; i < n; ++i) bad |= U((__builtin_bit_cast(U, p[i]) & kExp) == kExp);
+  if (bad) throw py::value_error(std::string(name) + ": contains NaN or Inf");
 }
 
 inline void expect_finite(const py::array& a, DType dt, const char* name) {
