@@ -181,6 +181,7 @@ const T* load_rows(const Ctx<T>& c, const IdxT<T>* rows, int64_t hh, bool contig
     T* dst = w.A.data() + r * c.C;
     if (c.cosine) {
       double n2 = 0;
+#pragma omp simd reduction(+ : n2)
       for (int64_t k = 0; k < c.C; ++k) n2 += static_cast<double>(src[k]) * src[k];
       const T inv = static_cast<T>(1.0 / std::max(std::sqrt(n2), kNormEps));
       for (int64_t k = 0; k < c.C; ++k) dst[k] = src[k] * inv;
@@ -547,7 +548,8 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
     if (c.cosine) {
 #pragma omp parallel for num_threads(nt) schedule(dynamic, 256)
       for (int64_t o = 0; o < M; ++o) {
-        double n2 = 0;
+        double n2 = 0;  // vectorised (a serial double chain: ~2.5 ms at M = 16384, C = 96)
+#pragma omp simd reduction(+ : n2)
         for (int64_t k = 0; k < C; ++k) n2 += static_cast<double>(c.fo[o * C + k]) * c.fo[o * C + k];
         colscale[o] = static_cast<T>(1.0 / (std::max(std::sqrt(n2), kNormEps) * p.temperature));
       }
