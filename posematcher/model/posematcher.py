@@ -331,7 +331,8 @@ class PoseMatcher(nn.Module):
             (:meth:`IOLayer.prepare_object`).  Eval mode only.  :meth:`forward` in eval mode computes the same
             cache itself when none is given, so the outputs are identical with and without it; a cache of other
             tensors, of changed weights or of the other ``use_kernels`` setting is a ValueError.  Run it under
-            ``torch.inference_mode()`` (and under the same autocast setting as the queries).
+            ``torch.inference_mode()`` (and under the same autocast setting as the queries).  Memory: about
+            ``7 * Cc`` floats a point (42 MiB for 16384 points of cpu_small, 112 MiB for the paper's Cc = 256).
 
         Example:
             >>> from posematcher.model import build_model

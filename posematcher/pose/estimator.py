@@ -83,7 +83,8 @@ class EstimatorConfig:
         seed: OpenCV RNG seed for RANSAC.
         cache_object: compute the template's query-independent network work (3D position encoding, the first
             IO-Layer's object side: :meth:`PoseMatcher.encode_object`) once and reuse it for every query
-            (same results); False recomputes it per query.
+            (same results; ~7 * Cc floats a template point, 42 MiB for 16384 points of cpu_small); False
+            recomputes it per query.
         precision: ``"fp32"`` (default) or ``"bf16"``: the network (forward, object cache, 3D refinement) under
             CPU autocast bfloat16, i.e. its convolutions and linear layers in bf16 (fast on CPUs with AMX /
             AVX512-BF16), while the attention, dual-softmax matching, pruning and the refinement geometry stay
