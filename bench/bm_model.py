@@ -5,7 +5,9 @@ precomputed 16384-point template.  kernel = ``build_model(use_kernels=True)``, r
 the refinement.  Random weights, so the coarse threshold is set to 0 (every mutual nearest neighbour is a
 match) to give the refiner its full 512 matches as a trained model would.
 
-Quick: cpu_small at 256x256.  Full: cpu_small and paper at 256x256 and 512x512.
+Quick: cpu_small at 256x256.  Full: cpu_small and paper at 256x256 and 512x512, and cpu_small at 256x256 with the
+template's object cache (``PoseMatcher.encode_object``, built once outside the timing, as a deployed estimator
+does; the ``_cached`` case).
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from _harness import Case  # noqa: E402
 M_TEMPLATE = 16384
 
 
-def _make(preset: str, size: int):
+def _make(preset: str, size: int, cached: bool = False):
     def make():
         import torch
 
@@ -46,9 +48,14 @@ def _make(preset: str, size: int):
         R0, t0 = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 200.0]])
 
         def run(model):
+            inp = data
+            if cached:
+                with torch.no_grad():
+                    inp = {**data, "obj_cache": model.encode_object(data)}
+
             def fn():
                 with torch.no_grad():
-                    pred = model(data)
+                    pred = model(inp)
                     ref = model.refine(pred, K, R0, t0)
                 return (pred["kept_idx"].double(), pred["obj_score"], pred["match_idx_i"].double(),
                         pred["match_idx_o"].double(), pred["match_conf"], ref["dT"], ref["dz"])
@@ -61,5 +68,9 @@ def _make(preset: str, size: int):
 def cases(quick: bool) -> list[Case]:
     grid = [("cpu_small", 256)] if quick else [("cpu_small", 256), ("cpu_small", 512), ("paper", 256),
                                                 ("paper", 512)]
-    return [Case(op="model", name=f"{p}_{s}x{s}_m16k", make=_make(p, s), tol=1e-4, repeats=5,
-                 extra={"preset": p, "size": s, "points": M_TEMPLATE}) for p, s in grid]
+    cases = [Case(op="model", name=f"{p}_{s}x{s}_m16k", make=_make(p, s), tol=1e-4, repeats=5,
+                  extra={"preset": p, "size": s, "points": M_TEMPLATE}) for p, s in grid]
+    if not quick:
+        cases.append(Case(op="model", name="cpu_small_256x256_m16k_cached", make=_make("cpu_small", 256, True),
+                          tol=1e-4, repeats=5, extra={"preset": "cpu_small", "size": 256, "points": M_TEMPLATE}))
+    return cases
