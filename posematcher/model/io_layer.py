@@ -107,8 +107,9 @@ class IOLayer(nn.Module):
 
         Returns ``{"x", "q", "k", "v", "terms", "mask"}``: the input ``x_o [B, M, C]``, its Q/K/V ``[B, M, H, D]``
         (float32 under autocast, as the attention runs), the :meth:`_Branch.static_terms` of ``(x_o, self_o)``
-        with ``self_o`` the object self-attention, and ``mask_o``.  :meth:`forward_prepared` then gives what :meth:`forward` gives, to float rounding (the
-        four attentions as separate linear attentions instead of the fused kernel).
+        with ``self_o`` the object self-attention, and ``mask_o``.  :meth:`forward_prepared` then gives what
+        :meth:`forward` gives, to float rounding (the four attentions as separate linear attentions instead of
+        the fused kernel, the concatenations as sums of GEMMs).
 
         Example:
             >>> layer = IOLayer(16, 2).eval()
