@@ -76,7 +76,8 @@ class IOLayer(nn.Module):
         d_model: C.  nhead: H (C divisible by H).  backend: ops backend (``"auto"`` | ``"torch"``).
 
     Forward: ``x_i [B, N, C]``, ``x_o [B, M, C]``, ``mask_i [B, N]``, ``mask_o [B, M]`` (bool, True = valid,
-    optional) -> ``(x_i' [B, N, C], x_o' [B, M, C])``.
+    optional) -> ``(x_i' [B, N, C], x_o' [B, M, C])``.  For an object seen by many queries,
+    :meth:`prepare_object` computes its query-independent side once and :meth:`forward_prepared` the rest.
 
     Example:
         >>> layer = IOLayer(16, 2)

@@ -57,7 +57,10 @@ class PoseMatcher(nn.Module):
     batch carries an initial pose (training); at inference the estimator runs PnP on the matches and calls
     :meth:`refine`.
 
-    ``forward(data, dense=None)`` never mutates ``data``.  ``dense`` (default: ``self.training``) materialises
+    ``forward(data, dense=None)`` never mutates ``data``.  In eval mode the query-independent object side (3D
+    encoding, the first IO-Layer's object projections, self-attention and static update terms,
+    :meth:`encode_object`) is taken from ``data["obj_cache"]`` or computed in the call the same way, and the first
+    layer runs as :meth:`IOLayer.forward_prepared` (the training-mode fused layer to float rounding).  ``dense`` (default: ``self.training``) materialises
     the differentiable confidence matrix and uses the dense P's column sums for pruning; otherwise the
     streaming kernel gives matches and pruning scores.
 
