@@ -560,7 +560,16 @@ class PoseMatcher(nn.Module):
         feat = obj_f.gather(1, sel[..., None].expand(-1, -1, obj_f.shape[-1]))
         msk = msk & pred["obj_mask"].gather(1, sel)
         size = pred["image_size"]
-        r = self.refiner(pred["feat_f"], size, K, R_init, t_init, pts, feat, msk)
+        # The refiner's work is per slot (R * window**2 image tokens): run it on the slots up to the last one any
+        # sample uses (the selected matches come first) and pad its per-slot outputs back to R; the unused,
+        # masked slots contribute nothing (zeros / False, as the refiner gives them).
+        R = sel.shape[1]
+        used = msk.any(dim=0).nonzero()
+        Rk = max(1, int(used[-1, 0]) + 1 if used.numel() else 1)
+        r = self.refiner(pred["feat_f"], size, K, R_init, t_init, pts[:, :Rk], feat[:, :Rk], msk[:, :Rk])
+        if Rk < R:
+            r = {**r, **{k: torch.cat([r[k], r[k].new_zeros(r[k].shape[0], R - Rk, *r[k].shape[2:])], dim=1)
+                         for k in ("center", "valid", "expec", "kpts")}}
         R_ref, t_ref = apply_refinement(R_init.float(), t_init.float(), K.float(), r["dT"], r["dz"], size)
         return {"ref_idx_o": sel, "ref_mask": msk, "ref_center": r["center"], "ref_valid": r["valid"],
                 "ref_expec": r["expec"], "ref_kpts": r["kpts"], "ref_radius_px": r["radius_px"], "ref_map": r["map"],

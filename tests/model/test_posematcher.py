@@ -360,6 +360,28 @@ class TestRefine:
         with pytest.raises(ValueError, match="t_init"):
             model.refine(pred, batch["K"], batch["R_init"], batch["t_init"][:1])
 
+    def test_unused_slots_are_skipped(self):
+        """Fewer matches than refiner.num_matches: the refiner runs on the used slots only; the result equals the
+        refiner on all (masked) slots, and the unused slots are zeros / False."""
+        model = tiny().eval()
+        batch = model_batch(B=2)
+        data = {k: v for k, v in batch.items() if k not in ("R_init", "t_init")}
+        with torch.no_grad():
+            pred = model(data)
+            r = model.refine(pred, batch["K"], batch["R_init"], batch["t_init"])
+            sel, msk = r["ref_idx_o"], r["ref_mask"]
+            assert 0 < int(msk.sum(1).max()) < sel.shape[1]                 # some slots unused
+            cf = pred["obj_feat_f"].shape[-1]
+            full = model.refiner(pred["feat_f"], pred["image_size"], batch["K"], batch["R_init"], batch["t_init"],
+                                 pred["obj_pts3d"].gather(1, sel[..., None].expand(-1, -1, 3)),
+                                 pred["obj_feat_f"].gather(1, sel[..., None].expand(-1, -1, cf)), msk)
+        for k in ("center", "valid", "expec", "kpts"):
+            assert r["ref_" + k].shape == full[k].shape
+            torch.testing.assert_close(r["ref_" + k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+            assert not r["ref_" + k][~msk].any(), k
+        for k in ("map", "dT", "dz", "zoom_logits"):
+            torch.testing.assert_close(r["ref_" + k] if k == "map" else r[k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+
     def test_gt_padding_in_training(self):
         model = tiny()
         batch = model_batch(B=2)
