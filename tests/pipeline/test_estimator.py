@@ -148,6 +148,86 @@ def _fixed(R, t, n):
     return PnPResult(R, t, np.ones(n, bool), None)
 
 
+class TestObjectCache:
+    def test_cached_and_uncached_give_the_same_pose(self, model, template, monkeypatch):
+        """The template's object side computed once (default) or per query: identical matches and poses,
+        through the 3D refinement (a random network has few mutual matches: a fixed pose stands in for PnP)."""
+        from posematcher.pose import estimator as E
+
+        R, t = random_rotations(1, 3)[0], np.array([5.0, -3.0, 500.0])
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
+        monkeypatch.setattr(E, "MIN_MATCHES", 1)
+        rng = np.random.default_rng(0)
+        cached = PoseEstimator(template, model=model, crop_size=128)
+        plain = PoseEstimator(template, model=model, crop_size=128, cache_object=False)
+        assert cached.config.cache_object and not plain.config.cache_object
+        for _ in range(2):
+            img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+            a, b = cached.estimate(img, K), plain.estimate(img, K)
+            assert a.ok and b.ok and a.n_matches == b.n_matches > 0
+            for k in ("kpts2d", "pts3d", "conf", "inliers", "template_idx"):
+                assert np.array_equal(a.matches[k], b.matches[k]), k
+            assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and not np.array_equal(a.t, t)
+        assert cached._cache is not None and plain._cache is None
+
+    def test_cache_follows_the_weights(self, template):
+        """Weights changed after the first query: the cache is rebuilt (same result as a fresh estimator)."""
+        net = tiny_pose_model()
+        est = PoseEstimator(template, model=net, crop_size=64, refine="none")
+        img = np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        est.estimate(img, K)
+        first = est._cache
+        with torch.no_grad():
+            net.pe3d.mlp[0].weight.mul_(2.0)
+        a = est.estimate(img, K)
+        assert est._cache is not first
+        b = PoseEstimator(template, model=net, crop_size=64, refine="none", cache_object=False).estimate(img, K)
+        assert a.n_matches == b.n_matches and np.array_equal(a.matches["conf"], b.matches["conf"])
+
+
+class TestPrecision:
+    def test_bf16_runs_the_network_under_autocast(self, model, template, monkeypatch):
+        """precision="bf16": backbone / linear layers in bf16, the attention and matching kernels get float32,
+        the object cache is encoded in bf16; PnP and the 3D refinement still give a finite pose."""
+        from posematcher import ops
+        from posematcher.pose import estimator as E
+
+        seen = {"backbone": set(), "ops": set()}
+        real_bb = model.backbone.forward
+
+        def bb(x):
+            out = real_bb(x)
+            seen["backbone"] |= {o.dtype for o in out}
+            return out
+
+        def spy(fn):
+            def f(*args, **kw):
+                seen["ops"] |= {a.dtype for a in args if isinstance(a, torch.Tensor) and a.is_floating_point()}
+                return fn(*args, **kw)
+            return f
+
+        monkeypatch.setattr(model.backbone, "forward", bb)
+        for name in ("linear_attention", "io_attention", "dual_softmax_match"):
+            monkeypatch.setattr(ops, name, spy(getattr(ops, name)))
+        R, t = random_rotations(1, 3)[0], np.array([5.0, -3.0, 500.0])
+        monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
+        monkeypatch.setattr(E, "MIN_MATCHES", 1)
+        img = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        res = PoseEstimator(template, model=model, crop_size=128, precision="bf16").estimate(img, K)
+        assert seen["backbone"] == {torch.bfloat16} and seen["ops"] == {torch.float32}
+        assert res.ok and res.n_matches > 0 and np.isfinite(res.t).all() and not np.array_equal(res.t, t)
+        assert np.isfinite(res.matches["conf"]).all()
+        seen["backbone"].clear()
+        est = PoseEstimator(template, model=model, crop_size=128)
+        est.estimate(img, K)
+        assert seen["backbone"] == {torch.float32} and est._cache["x_o"].dtype == torch.float32
+
+    def test_bf16_cache_dtype(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64, precision="bf16")
+        est.estimate(np.zeros((64, 64, 3), np.uint8), K)
+        assert est._cache["x_o"].dtype == torch.bfloat16 and est._cache["layer0"]["q"].dtype == torch.float32
+
+
 class TestInputs:
     @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
                                        np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
@@ -170,7 +250,8 @@ class TestInputs:
         b = est.estimate(torch.zeros(3, 64, 64), K)
         assert a.n_matches == b.n_matches
 
-    @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0}])
+    @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
+                                    {"precision": "fp16"}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
