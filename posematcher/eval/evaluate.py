@@ -54,6 +54,7 @@ class EvalConfig:
     template_crop: int = 256
     prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
     match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's, 0.1)
+    retrieval_views: int = 0                # > 0: second pass on the best views' points (EstimatorConfig)
     refine: str = "3d"
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
@@ -71,6 +72,9 @@ class EvalConfig:
             raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
+        if isinstance(self.retrieval_views, bool) or not isinstance(self.retrieval_views, int) \
+                or self.retrieval_views < 0:
+            raise ValueError(f"retrieval_views: expected an int >= 0, got {self.retrieval_views!r}")
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
         if self.max_queries is not None and self.max_queries < 1:
@@ -299,7 +303,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                                          sampling=cfg.sampling, view_percent=cfg.template_percent,
                                          crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
                     tpl.save(tp)
-                ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed}
+                ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
+                        "retrieval_views": cfg.retrieval_views}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

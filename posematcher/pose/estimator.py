@@ -90,6 +90,12 @@ class EstimatorConfig:
             AVX512-BF16), while the attention, dual-softmax matching, pruning and the refinement geometry stay
             float32 (as in autocast training).  Results differ from fp32 (bf16 features: in bench/bm_pipeline.py's
             random-weights case 67-69 of 69 matches agree); not validated on trained weights yet.
+        retrieval_views: 0 (default, the paper): match against the whole template.  ``k > 0``: two passes (an
+            extension, not in the paper) -- the first over the whole template scores each reference view by the
+            summed pruning confidence (``obj_score``) of its points that survive the pruning, the second
+            matches the query against the points of the ``k`` best views only (the template's point budget
+            over ``k`` views: a density close to training's two templates, and fewer look-alike points from
+            far views competing in the dual softmax).  Costs a second, smaller forward pass.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -100,6 +106,7 @@ class EstimatorConfig:
     seed: int = 0
     cache_object: bool = True
     precision: str = "fp32"
+    retrieval_views: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -117,6 +124,10 @@ class EstimatorConfig:
             raise ValueError(f"refine: expected one of {REFINE_MODES}, got {self.refine!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
+        if isinstance(self.retrieval_views, bool) or not isinstance(self.retrieval_views, int) \
+                or self.retrieval_views < 0:
+            raise ValueError(f"retrieval_views: expected an int >= 0 (0 = the whole template), got "
+                             f"{self.retrieval_views!r}")
 
 
 def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -225,15 +236,34 @@ class PoseEstimator:
         t0 = time.perf_counter()
         with torch.inference_mode(), self._autocast():
             pred = self.model({"image": x, **self._obj, **self._object_cache()})
+            sel = None
+            if 0 < cfg.retrieval_views < self.template.num_views:
+                tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
+                sel = self.retrieve_points(pred, cfg.retrieval_views)
+                pred = self.model({"image": x, **{k: v[:, sel] for k, v in self._obj.items()}})
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
         pts = pred["match_pts3d"].float().numpy().astype(np.float64)
         conf = pred["match_conf"].float().numpy().astype(np.float64)
-        tidx = pred["match_idx_o"].numpy()
+        tidx = pred["match_idx_o"]
+        tidx = (tidx if sel is None else sel[tidx]).numpy()
         tm["model"] = (time.perf_counter() - t0) * 1e3
         res = self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
         res.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return res
+
+    def view_scores(self, pred: dict) -> torch.Tensor:
+        """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a
+        forward's output on the whole template)."""
+        v = self.template.view_idx[pred["kept_idx"][0]]
+        score = pred["obj_score"][0].float() * pred["kept_mask"][0].float()
+        return torch.zeros(self.template.num_views).index_add_(0, v, score)
+
+    def retrieve_points(self, pred: dict, k: int) -> torch.Tensor:
+        """int64 indices (ascending) of the template points of the ``k`` views with the best
+        :meth:`view_scores`."""
+        top = torch.topk(self.view_scores(pred), k).indices
+        return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
 
     def _autocast(self):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16")

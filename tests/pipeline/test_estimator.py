@@ -228,6 +228,53 @@ class TestPrecision:
         assert est._cache["x_o"].dtype == torch.bfloat16 and est._cache["layer0"]["q"].dtype == torch.float32
 
 
+class TestRetrieval:
+    """retrieval_views = k: the second pass matches against the points of the k best-scoring views only."""
+
+    def test_view_scores_sum_the_kept_points(self, model, template):
+        est = PoseEstimator(template, model=model, crop_size=64)
+        x = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+        with torch.inference_mode():
+            pred = model({"image": x, **template.to_batch()})
+        s = est.view_scores(pred)
+        assert s.shape == (template.num_views,) and (s >= 0).all()
+        assert torch.allclose(s.sum(), (pred["obj_score"][0] * pred["kept_mask"][0]).sum().float(), rtol=1e-5)
+        v = template.view_idx[pred["kept_idx"][0]]
+        assert torch.allclose(s[2], pred["obj_score"][0][v == 2].sum().float(), rtol=1e-5)
+        sel = est.retrieve_points(pred, 2)
+        top = set(torch.topk(s, 2).indices.tolist())
+        assert set(template.view_idx[sel].tolist()) == top
+        assert len(sel) == int(torch.isin(template.view_idx, torch.tensor(sorted(top))).sum())
+        assert (sel[1:] > sel[:-1]).all()
+
+    def test_second_pass_on_the_retrieved_views(self, template, monkeypatch):
+        loose = tiny_pose_model(coarse={"threshold": 0.0})   # every mutual nearest neighbour is a match
+        est = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none")
+        picked = {}
+        orig = est.retrieve_points
+
+        def spy(pred, k):
+            picked["sel"] = orig(pred, k)
+            picked["M"] = pred["obj_pts3d"].shape[1]
+            return picked["sel"]
+
+        monkeypatch.setattr(est, "retrieve_points", spy)
+        img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
+        res = est.estimate(img, K)
+        assert picked["M"] == template.num_points and "retrieval_pass1" in res.timings
+        views = set(template.view_idx[picked["sel"]].tolist())
+        assert len(views) == 2 and res.n_matches > 0
+        tidx = res.matches["template_idx"]
+        assert set(template.view_idx[torch.from_numpy(tidx)].tolist()) <= views
+        # matched 3D points are the template's points at those (original) indices
+        assert np.allclose(res.matches["pts3d"], template.pts3d[torch.from_numpy(tidx)].double().numpy(), atol=1e-4)
+        # k >= the number of views: one pass over the whole template, as retrieval_views = 0
+        full = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=template.num_views, refine="none")
+        r0 = PoseEstimator(template, model=loose, crop_size=64, refine="none").estimate(img, K)
+        r1 = full.estimate(img, K)
+        assert "retrieval_pass1" not in r1.timings and r1.n_matches == r0.n_matches
+
+
 class TestInputs:
     @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
                                        np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
@@ -251,7 +298,8 @@ class TestInputs:
         assert a.n_matches == b.n_matches
 
     @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
-                                    {"precision": "fp16"}])
+                                    {"precision": "fp16"}, {"retrieval_views": -1}, {"retrieval_views": True},
+                                    {"retrieval_views": 1.5}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
