@@ -1,0 +1,52 @@
+#!/usr/bin/env python
+"""A one-shot benchmark of a training run's *validation* objects (held out of its training set), with the HOPE
+benchmark's camera, image size, spans and view counts: for choosing inference settings (template size, view
+retrieval, match threshold) without looking at the HOPE test objects.
+
+    python scripts/make_val_benchmark.py --objects "ycb,pybullet,random_urdfs/0*" --train-data CACHE \
+        --out data/val_bench [--queries 10] [--refs 200] [--seed 0] [--val-fraction 0.05]
+
+``--objects`` must be the spec the training cache was rendered from (obj_id k = the k-th object of the spec) and
+``--seed`` / ``--val-fraction`` the run's (``posematcher.train.build.split_objects``).  Untextured meshes get the
+library's procedural texture, so their look may differ from the training renders: these objects are unseen either
+way.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv=None) -> int:
+    from posematcher.data.bop import BopDataset
+    from posematcher.data.generate import BENCH_K, BENCH_SIZE
+    from posematcher.data.objects import load_object, select
+    from posematcher.eval.synthetic import make_synthetic_benchmark
+    from posematcher.train.build import split_objects
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--objects", required=True)
+    ap.add_argument("--train-data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--queries", type=int, default=10)
+    ap.add_argument("--refs", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-fraction", type=float, default=0.05)
+    a = ap.parse_args(argv)
+    ids = BopDataset(a.train_data, split="train_pbr").obj_ids
+    _, val_ids = split_objects(ids, a.val_fraction, a.seed)
+    refs = select(a.objects)
+    objs = [load_object(refs[i - 1]) for i in val_ids]
+    print("validation objects:", ", ".join(f"{i}={o.name}" for i, o in zip(val_ids, objs)))
+    s = make_synthetic_benchmark(objs, a.out, n_refs=a.refs, n_queries=a.queries, size=BENCH_SIZE, K=BENCH_K,
+                                 ref_span_px=240.0, query_span_px=(80.0, 240.0), jitter=0.1, seed=2024,
+                                 obj_ids=val_ids, overwrite=True)
+    print(s)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
