@@ -324,6 +324,8 @@ def add_estimate(sub) -> None:
     p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d", help="refinement (default 3d)")
     p.add_argument("--retrieval-views", type=int, default=0,
                    help="0: match the whole template (default); K: a second pass on the K best views' points")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="network precision (bf16: CPU autocast; default fp32)")
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
     p.add_argument("--weights", default=None, help="weights (must be the template's; default as build-template)")
@@ -344,7 +346,7 @@ def _run_estimate(args) -> int:
     ov = {"fine": {"enabled": True}} if args.refine == "2d" else None
     est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels, overrides=ov,
                         crop_size=args.crop_size, reproj_px=args.reproj_px, refine=args.refine,
-                        retrieval_views=args.retrieval_views)
+                        retrieval_views=args.retrieval_views, precision=args.precision)
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
@@ -393,6 +395,8 @@ def add_evaluate(sub) -> None:
     p.add_argument("--retrieval-views", type=int, default=0,
                    help="0: match the whole template (the paper); K: a second pass on the points of the K best-"
                         "scoring reference views")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="network precision of the estimator (bf16: CPU autocast; default fp32)")
     p.add_argument("--match-threshold", type=float, default=None,
                    help="coarse match confidence threshold in [0, 1) (default: the network's, 0.1)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d",
@@ -419,6 +423,7 @@ def _run_evaluate(args) -> int:
                      weights=args.weights, use_kernels=not args.no_kernels, template_points=args.points,
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
                      match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
+                     precision=args.precision,
                      refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)

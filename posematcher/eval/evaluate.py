@@ -55,6 +55,7 @@ class EvalConfig:
     prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
     match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's, 0.1)
     retrieval_views: int = 0                # > 0: second pass on the best views' points (EstimatorConfig)
+    precision: str = "fp32"                 # the estimator's network precision: "fp32" | "bf16" (EstimatorConfig)
     refine: str = "3d"
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
@@ -75,6 +76,8 @@ class EvalConfig:
         if isinstance(self.retrieval_views, bool) or not isinstance(self.retrieval_views, int) \
                 or self.retrieval_views < 0:
             raise ValueError(f"retrieval_views: expected an int >= 0, got {self.retrieval_views!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision: expected 'fp32' or 'bf16', got {self.precision!r}")
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
         if self.max_queries is not None and self.max_queries < 1:
@@ -304,7 +307,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                                          crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
-                        "retrieval_views": cfg.retrieval_views}
+                        "retrieval_views": cfg.retrieval_views, "precision": cfg.precision}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)
