@@ -104,7 +104,6 @@ class TestErrors:
                                            (["--prune", "120"], "prune"),
                                            (["--match-threshold", "1.5"], "match_threshold"),
                                            (["--retrieval-views", "-1"], "retrieval_views"),
-                                           (["--precision", "fp16"], "precision"),
                                            (["--detections", "missing.json"], "missing")])
     def test_one_line_exit_2(self, tiny_bop, tmp_path, capsys, extra, msg):
         rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(tmp_path),

@@ -52,6 +52,15 @@ class TestHelp:
         err = capsys.readouterr().err
         assert e.value.code == 2 and err.count("\n") == 1 and "--template" in err
 
+    @pytest.mark.parametrize("argv,msg", [(["evaluate", "--bop", ".", "--precision", "fp16"], "--precision"),
+                                          (["estimate", "--template", "t", "--image", "i", "--precision", "x"],
+                                           "--precision")])
+    def test_bad_choice_is_one_line(self, capsys, argv, msg):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and msg in err
+
 
 class TestBuildTemplateAndEstimate:
     def test_build_template(self, template_file, tiny_weights):
