@@ -83,6 +83,17 @@ def summarize(run_dir: str | Path) -> dict[str, Any]:
     return out
 
 
+def _running_mean(ys: list[float], win: int) -> list[float]:
+    """Centred running mean over ``win`` entries, ignoring non-finite ones (nan where a window has none)."""
+    if win <= 1:
+        return ys
+    out, h = [], win // 2
+    for i in range(len(ys)):
+        w = [y for y in ys[max(0, i - h):i + h + 1] if math.isfinite(y)]
+        out.append(sum(w) / len(w) if w else float("nan"))
+    return out
+
+
 def _plot(run_dir: Path, rows: list[dict[str, str]], val: list[dict[str, str]], path: Path) -> bool:
     try:
         import matplotlib
@@ -95,10 +106,14 @@ def _plot(run_dir: Path, rows: list[dict[str, str]], val: list[dict[str, str]], 
     fig, axes = plt.subplots(1, 2 if val else 1, figsize=(11 if val else 6, 4), squeeze=False)
     ax = axes[0][0]
     loss_keys = [k for k in rows[0] if k.startswith("loss")]
+    win = max(1, len(rows) // 100)          # a centred running mean: per-step losses are too noisy to read
     for k in loss_keys:
         ys = [_num(r.get(k, "")) for r in rows]
         if any(math.isfinite(y) and y > 0 for y in ys):
-            ax.plot(steps, ys, label=k, linewidth=1.5 if k == "loss" else 0.8, alpha=1.0 if k == "loss" else 0.7)
+            line, = ax.plot(steps, _running_mean(ys, win), label=k if win == 1 else f"{k} (mean of {win})",
+                            linewidth=1.5 if k == "loss" else 0.9)
+            if win > 1 and k == "loss":
+                ax.plot(steps, ys, color=line.get_color(), linewidth=0.5, alpha=0.2)
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     if all(_num(r.get("loss", "nan")) > 0 for r in rows):
@@ -109,10 +124,20 @@ def _plot(run_dir: Path, rows: list[dict[str, str]], val: list[dict[str, str]], 
     if val:
         ax2 = axes[0][1]
         vs = [_num(r["step"]) for r in val]
+        counts = []
         for k in val[0]:
             if k in ("step", "epoch"):
                 continue
-            ax2.plot(vs, [_num(r.get(k, "")) for r in val], marker="o", label=k)
+            ys = [_num(r.get(k, "")) for r in val]
+            if any(math.isfinite(y) and y > 1.0 for y in ys):     # a count (matches per sample), not a rate
+                counts.append((k, ys))
+                continue
+            ax2.plot(vs, ys, marker="o", label=k)
+        for k, ys in counts:
+            ax3 = ax2.twinx()
+            ax3.plot(vs, ys, marker="s", linestyle="--", color="0.4", label=k)
+            ax3.set_ylabel(k)
+            ax3.legend(fontsize=8, loc="upper center")
         ax2.set_xlabel("step")
         ax2.set_ylabel("validation")
         ax2.set_ylim(-0.02, 1.02)
