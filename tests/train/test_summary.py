@@ -33,3 +33,13 @@ class TestSummary:
         assert len(err) == 1 and "run_dir" in err[0]
         assert main(["train-summary", str(tmp_path)]) == 0
         assert json.loads(capsys.readouterr().out)["steps"] == 0 and (tmp_path / "summary.json").is_file()
+
+
+class TestRunningMean:
+    def test_centred_window_skips_non_finite(self):
+        from posematcher.train.summary import _running_mean
+
+        assert _running_mean([1.0, 2.0, 3.0], 1) == [1.0, 2.0, 3.0]
+        assert _running_mean([1.0, float("nan"), 3.0, 5.0], 3) == [1.0, 2.0, 4.0, 4.0]
+        out = _running_mean([float("nan")] * 3, 3)
+        assert all(x != x for x in out)
