@@ -237,6 +237,11 @@ def add_demo(sub) -> None:
     p.add_argument("--points", type=int, default=4096, help="template points (default 4096)")
     p.add_argument("--size", type=_size, default=(320, 240), help="render WIDTHxHEIGHT (default 320x240)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--retrieval-views", type=int, default=None,
+                   help="second pass on the K best reference views' points (0 = the paper's single pass; default: "
+                        "the demo's setting for the shipped weights)")
+    p.add_argument("--match-threshold", type=float, default=None,
+                   help="coarse match confidence threshold (default: the demo's setting for the shipped weights)")
     p.add_argument("--no-sift", action="store_true", help="skip the SIFT baseline")
     p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -250,7 +255,8 @@ def _run_demo(args) -> int:
     _threads(args)
     run_demo(args.out, object_name=args.object, weights=args.weights, refs=args.refs, queries=args.queries,
              points=args.points, size=args.size, seed=args.seed, use_kernels=not args.no_kernels,
-             sift=not args.no_sift, progress=not args.no_progress)
+             sift=not args.no_sift, progress=not args.no_progress, retrieval_views=args.retrieval_views,
+             match_threshold=args.match_threshold)
     return 0
 
 

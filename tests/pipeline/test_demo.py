@@ -2,6 +2,7 @@
 no object package): every stage and its report; the default object (a HOPE scan) and its missing-package error."""
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -10,7 +11,8 @@ import trimesh
 
 from posematcher import cli
 from posematcher.data import objects as O
-from posematcher.demo import DEFAULT_OBJECT, DEMO_REQUIREMENTS, demo_object, run_demo
+from posematcher.demo import (DEFAULT_OBJECT, DEMO_MATCH_THRESHOLD, DEMO_REQUIREMENTS, DEMO_RETRIEVAL_VIEWS, demo_object,
+                              run_demo)
 from posematcher.pose import weights as W
 from tests.data.test_objects import write_textured_quad
 
@@ -25,7 +27,11 @@ class TestDemo:
         r = run_demo("demo", object_name="box", refs=8, queries=3, points=128, size=(160, 120),
                      progress=False, log=lines.append)
         text = "\n".join(lines)
-        assert r["weights"] == str(tiny_weights) and f"(weights: {tiny_weights})" in text
+        assert r["weights"] == str(tiny_weights) and f"(weights: {tiny_weights};" in text
+        assert f"second pass on the {DEMO_RETRIEVAL_VIEWS} best views" in text
+        run = json.loads((tmp_path / "demo" / "eval" / "run.json").read_text())
+        assert run["config"]["retrieval_views"] == DEMO_RETRIEVAL_VIEWS
+        assert run["network"]["coarse"]["threshold"] == DEMO_MATCH_THRESHOLD
         assert "note:" not in text and "random" not in text
         assert "of procedural/textured_box (" in text and "procedural texture" in text
         assert r["object"] == "procedural/textured_box"
