@@ -242,6 +242,8 @@ def add_demo(sub) -> None:
                         "the demo's setting for the shipped weights)")
     p.add_argument("--match-threshold", type=float, default=None,
                    help="coarse match confidence threshold (default: the demo's setting for the shipped weights)")
+    p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
+                   help="refinement after PnP (default: the demo's setting for the shipped weights, none)")
     p.add_argument("--no-sift", action="store_true", help="skip the SIFT baseline")
     p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -256,7 +258,7 @@ def _run_demo(args) -> int:
     run_demo(args.out, object_name=args.object, weights=args.weights, refs=args.refs, queries=args.queries,
              points=args.points, size=args.size, seed=args.seed, use_kernels=not args.no_kernels,
              sift=not args.no_sift, progress=not args.no_progress, retrieval_views=args.retrieval_views,
-             match_threshold=args.match_threshold)
+             match_threshold=args.match_threshold, refine=args.refine)
     return 0
 
 

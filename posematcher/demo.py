@@ -68,12 +68,15 @@ def _describe(obj) -> str:
 # match above the threshold with these weights, a second pass on the best views' points does.
 DEMO_RETRIEVAL_VIEWS = 3
 DEMO_MATCH_THRESHOLD = 0.05
+# The shipped weights' 3D refiner is undertrained: on the validation objects it turns 8 PnP poses within 0.1 d
+# into 3 (docs/training.md), so the demo reports the PnP pose ("none"); "3d" is the paper's pipeline.
+DEMO_REFINE = "none"
 
 
 def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT_OBJECT, weights: str | None = None,
              refs: int = 60, queries: int = 12, points: int = 4096, size: tuple[int, int] = (320, 240),
              seed: int = 0, use_kernels: bool = True, sift: bool = True, progress: bool = True,
-             retrieval_views: int | None = None, match_threshold: float | None = None,
+             retrieval_views: int | None = None, match_threshold: float | None = None, refine: str | None = None,
              log: Callable[[str], None] = print) -> dict:
     """Runs the demo (module docstring) on ``object_name`` (:func:`demo_object`); returns ``{"summary",
     "sift_summary", "viz_dir", "seconds", "object", "weights"}`` (``weights``: the file loaded, None = random)."""
@@ -101,7 +104,8 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
     log(f"[2/3] template ({points} points) + pose estimation of {queries} queries (weights: "
         f"{'random init' if path is None else path}; second pass on the "
         f"{DEMO_RETRIEVAL_VIEWS if retrieval_views is None else retrieval_views} best views, match threshold "
-        f"{DEMO_MATCH_THRESHOLD if match_threshold is None else match_threshold})")
+        f"{DEMO_MATCH_THRESHOLD if match_threshold is None else match_threshold}, refinement "
+        f"{DEMO_REFINE if refine is None else refine})")
 
     def show(rec: dict) -> None:
         d, add = rec["diameter"], "ADD-S" if rec["symmetric"] else "ADD  "
@@ -116,7 +120,8 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
     rv = DEMO_RETRIEVAL_VIEWS if retrieval_views is None else retrieval_views
     th = DEMO_MATCH_THRESHOLD if match_threshold is None else match_threshold
     cfg = EvalConfig(method="posematcher", weights=w, use_kernels=use_kernels, template_points=points,
-                     viz_dir=str(viz), viz_max=queries, seed=seed, retrieval_views=rv, match_threshold=th)
+                     viz_dir=str(viz), viz_max=queries, seed=seed, retrieval_views=rv, match_threshold=th,
+                     refine=DEMO_REFINE if refine is None else refine)
     summary = evaluate(out / "data", out / "eval", cfg, progress=progress, on_query=show)
     rate = summary["mean"]["add_s_01d"]
     log(f"posematcher: ADD(-S)@0.1d = {100 * rate:.1f} % of {summary['n_queries']} queries, "

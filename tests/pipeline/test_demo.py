@@ -11,8 +11,8 @@ import trimesh
 
 from posematcher import cli
 from posematcher.data import objects as O
-from posematcher.demo import (DEFAULT_OBJECT, DEMO_MATCH_THRESHOLD, DEMO_REQUIREMENTS, DEMO_RETRIEVAL_VIEWS, demo_object,
-                              run_demo)
+from posematcher.demo import (DEFAULT_OBJECT, DEMO_MATCH_THRESHOLD, DEMO_REFINE, DEMO_REQUIREMENTS,
+                              DEMO_RETRIEVAL_VIEWS, demo_object, run_demo)
 from posematcher.pose import weights as W
 from tests.data.test_objects import write_textured_quad
 
@@ -32,6 +32,7 @@ class TestDemo:
         run = json.loads((tmp_path / "demo" / "eval" / "run.json").read_text())
         assert run["config"]["retrieval_views"] == DEMO_RETRIEVAL_VIEWS
         assert run["network"]["coarse"]["threshold"] == DEMO_MATCH_THRESHOLD
+        assert run["config"]["refine"] == DEMO_REFINE and f"refinement {DEMO_REFINE}" in text
         assert "note:" not in text and "random" not in text
         assert "of procedural/textured_box (" in text and "procedural texture" in text
         assert r["object"] == "procedural/textured_box"
