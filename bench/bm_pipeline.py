@@ -3,8 +3,8 @@ against a 16384-point template (cpu_small; pruned 16k -> 8k -> 4k), coarse match
 refinement.  kernel = ``use_kernels=True`` (the C++ kernels where built), reference = ``use_kernels=False``
 (pure torch), same seeded random weights; the outputs compared are the match count and the pose.
 
-No trained weights ship yet, so the coarse threshold is 0 (every mutual nearest neighbour is a match, as
-bm_model) and the template is random features on a 100 mm box: PnP sees random matches, finds no consensus
+The bench uses seeded random weights (independent of the shipped file), so the coarse threshold is 0 (every
+mutual nearest neighbour is a match, as bm_model) and the template is random features on a 100 mm box: PnP sees random matches, finds no consensus
 and runs all its RANSAC iterations (the worst case for the PnP stage); a fixed pose then stands in for the PnP
 result so that the 3D refinement runs, as it would after a successful PnP with trained weights.
 

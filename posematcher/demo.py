@@ -9,7 +9,7 @@
    with random rotation, light and background (``OUT/data``, BOP layout).
 2. Builds the object's template from the references with the shipped weights
    (:data:`~posematcher.pose.weights.DEFAULT_WEIGHTS`, loaded with no flag once the file exists; a seeded random
-   initialisation with a notice while none ship), estimates each query's pose, prints its ADD error, and the
+   initialisation with a notice when the file is missing), estimates each query's pose, prints its ADD error, and the
    ADD(-S)@0.1d rate.
 3. Writes the visualisations (matches coloured by object coordinates; estimated vs ground-truth box and
    contour) to ``OUT/viz`` and the evaluation tables / plots to ``OUT/eval``.

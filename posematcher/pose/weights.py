@@ -30,7 +30,7 @@ __all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "resolve_
            "load_model", "apply_overrides", "config_of_weights"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_small.safetensors"
-NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (none ship yet): using a seeded random "
+NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is missing): using a seeded random "
                      f"initialisation of the cpu_small network, so poses will be essentially random; train with "
                      f"`posematcher train` and pass --weights FILE (or copy it there)")
 
