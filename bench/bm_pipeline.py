@@ -6,7 +6,8 @@ refinement.  kernel = ``use_kernels=True`` (the C++ kernels where built), refere
 The bench uses seeded random weights (independent of the shipped file), so the coarse threshold is 0 (every
 mutual nearest neighbour is a match, as bm_model) and the template is random features on a 100 mm box: PnP
 sees random matches, finds no consensus and runs all its RANSAC iterations (the worst case for the PnP stage); a
-fixed pose then stands in for the PnP result so that the 3D refinement runs, as it would after a successful PnP with trained weights.
+fixed pose then stands in for the PnP result so that the 3D refinement runs, as it would after a successful PnP
+with trained weights.
 
 The template's query-independent network work (EstimatorConfig.cache_object, on by default) is computed once,
 at the first (warm-up) estimate, as a deployed estimator would.
