@@ -316,6 +316,15 @@ def _run_build_template(args) -> int:
 
 # ----------------------------------------------------------------------------------------------- estimate
 
+def _estimator_flags(p) -> None:
+    """EstimatorConfig's opt-in inference flags (estimate, evaluate)."""
+    p.add_argument("--retrieval-views", type=int, default=0,
+                   help="0: match the whole template (the paper); K: a second pass on the points of the K best-"
+                        "scoring reference views")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="network precision of the estimator (bf16: CPU autocast; default fp32)")
+
+
 def add_estimate(sub) -> None:
     p = sub.add_parser("estimate", help="estimate an object's pose in one image from its template",
                        description="Box zoom-in crop, the network, PnP RANSAC and 3D refinement. Prints the pose "
@@ -330,10 +339,7 @@ def add_estimate(sub) -> None:
     p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
     p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d", help="refinement (default 3d)")
-    p.add_argument("--retrieval-views", type=int, default=0,
-                   help="0: match the whole template (default); K: a second pass on the K best views' points")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="network precision (bf16: CPU autocast; default fp32)")
+    _estimator_flags(p)
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
     p.add_argument("--weights", default=None, help="weights (must be the template's; default as build-template)")
@@ -400,11 +406,7 @@ def add_evaluate(sub) -> None:
     p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="template keypoint sampling")
     p.add_argument("--prune", type=float, default=None,
                    help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")
-    p.add_argument("--retrieval-views", type=int, default=0,
-                   help="0: match the whole template (the paper); K: a second pass on the points of the K best-"
-                        "scoring reference views")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="network precision of the estimator (bf16: CPU autocast; default fp32)")
+    _estimator_flags(p)
     p.add_argument("--match-threshold", type=float, default=None,
                    help="coarse match confidence threshold in [0, 1) (default: the network's, 0.1)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d",

@@ -73,11 +73,9 @@ class EvalConfig:
             raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
-        if isinstance(self.retrieval_views, bool) or not isinstance(self.retrieval_views, int) \
-                or self.retrieval_views < 0:
-            raise ValueError(f"retrieval_views: expected an int >= 0, got {self.retrieval_views!r}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision: expected 'fp32' or 'bf16', got {self.precision!r}")
+        from ..pose.estimator import EstimatorConfig
+
+        EstimatorConfig(retrieval_views=self.retrieval_views, precision=self.precision)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
         if self.max_queries is not None and self.max_queries < 1:
