@@ -20,7 +20,7 @@ import numpy as np
 __all__ = [
     "check_K", "check_pose", "check_points", "project", "backproject", "to_object", "fibonacci_sphere", "look_at",
     "rot_z", "rotation_angle_deg", "pairwise_rotation_angles_deg", "random_rotation", "axis_angle", "crop_K",
-    "crop_affine", "apply_affine",
+    "crop_affine", "apply_affine", "compose_affine", "inplane_rotation",
 ]
 
 
@@ -182,3 +182,28 @@ def crop_K(K: np.ndarray, A: np.ndarray) -> np.ndarray:
     """Intrinsics after the crop/resize affine ``A`` (2x3, axis-aligned scale + shift): ``K' = [A; 0 0 1] K``."""
     A3 = np.vstack([A, [0.0, 0.0, 1.0]])
     return A3 @ np.asarray(K, np.float64)
+
+
+def compose_affine(A2: np.ndarray, A1: np.ndarray) -> np.ndarray:
+    """The 2x3 affine ``A2 o A1`` (``A1`` first)."""
+    A2, A1 = np.asarray(A2, np.float64), np.asarray(A1, np.float64)
+    return np.hstack([A2[:, :2] @ A1[:, :2], (A2[:, :2] @ A1[:, 2] + A2[:, 2])[:, None]])
+
+
+def inplane_rotation(K: np.ndarray, deg: float, center: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An image rotated by ``deg`` about the pixel ``center`` as the view of a camera rolled about its optical axis.
+
+    Returns ``(A [2, 3], Rz [3, 3], K_rot [3, 3])``: ``A`` maps pixels of the image to the rotated image
+    (``cv2.warpAffine``'s convention; positive ``deg`` turns the content clockwise on screen, x right, y down),
+    ``Rz = rot_z(deg)`` rolls the camera (a pose ``(R, t)`` becomes ``(Rz R, Rz t)``) and ``K_rot`` is ``K`` with
+    its principal point moved by ``A``, so that ``K_rot Rz = [A; 0 0 1] K``.  Exact for square pixels
+    (``fx == fy``, no skew); otherwise ``K_rot`` keeps ``fx, fy`` and the identity holds to ``|fx - fy| / f``.
+    """
+    K = np.asarray(K, np.float64)
+    Rz = rot_z(deg)
+    c = np.asarray(center, np.float64).reshape(2)
+    R2 = Rz[:2, :2]
+    A = np.hstack([R2, (c - R2 @ c)[:, None]])
+    K_rot = K.copy()
+    K_rot[:2, 2] = apply_affine(A, K[None, :2, 2])[0]
+    return A, Rz, K_rot

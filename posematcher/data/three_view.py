@@ -18,7 +18,10 @@ crop is ``(8 j + 3.5, 8 i + 3.5)``) the surface point seen there is back-project
 
 Augmentations: CDPN dynamic zoom-in of the query box (random shift and scale, square crop resized to a fixed size, K
 updated), colour jitter, Gaussian noise and blur (every view, independently), random background replacement of the
-query, and one random rotation of the object's canonical frame applied to all three views.
+query, one random rotation of the object's canonical frame applied to all three views, and (``inplane_rot_deg``)
+a random roll of the query camera about its optical axis: the query crop rotated about its centre, with the pose
+``R, t`` and ``K`` of the rolled camera (:func:`~posematcher.data.geometry.inplane_rotation`), so the network learns
+to match across in-plane rotations its reference views do not have.
 
 Example:
     >>> ds = ThreeViewDataset("cache/", ThreeViewConfig.cpu_small())        # doctest: +SKIP
@@ -37,8 +40,8 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from .bop import BopDataset, BopInstance
-from .geometry import (apply_affine, axis_angle, backproject, crop_affine, crop_K, fibonacci_sphere, look_at,
-                       pairwise_rotation_angles_deg, project, random_rotation, to_object)
+from .geometry import (apply_affine, axis_angle, backproject, compose_affine, crop_affine, crop_K, fibonacci_sphere,
+                       inplane_rotation, look_at, pairwise_rotation_angles_deg, project, random_rotation, to_object)
 
 __all__ = [
     "ThreeViewConfig", "ThreeViewDataset", "fibonacci_views", "distance_for_span", "sample_positive",
@@ -183,7 +186,7 @@ def query_ground_truth(pts3d: np.ndarray, pts_valid: np.ndarray, R: np.ndarray, 
 
         d = depth[fv[ok], fu[ok]].astype(np.float64)
         X = to_object(backproject(np.stack([fu[ok], fv[ok]], 1).astype(np.float64), d, K), R, t)
-        f = 0.5 * (Kc[0, 0] + Kc[1, 1])
+        f = 0.5 * (np.hypot(Kc[0, 0], Kc[1, 0]) + np.hypot(Kc[0, 1], Kc[1, 1]))  # focal in crop pixels (any roll)
         tol = match_tol_px * d / f
         dist, j = cKDTree(pts3d[vis_idx]).query(X, k=1)
         gt_match[np.flatnonzero(ok)] = np.where(dist <= tol, vis_idx[np.minimum(j, len(vis_idx) - 1)], -1)
@@ -305,6 +308,7 @@ class ThreeViewConfig:
     init_rot_deg: float = 15.0
     init_offset_px: float = 16.0
     init_zoom: tuple[float, float] = (0.85, 1.15)
+    inplane_rot_deg: float = 0.0                     # query crop rolled by U(-this, this) degrees (augment)
 
     def __post_init__(self):
         for name in ("query_size", "template_size"):
@@ -316,6 +320,8 @@ class ThreeViewConfig:
         lo, hi = self.pos_range_deg
         if not 0 <= lo < hi:
             raise ValueError(f"pos_range_deg: expected 0 <= lo < hi, got {self.pos_range_deg}")
+        if not 0 <= self.inplane_rot_deg <= 180:
+            raise ValueError(f"inplane_rot_deg: expected degrees in [0, 180], got {self.inplane_rot_deg!r}")
 
     @classmethod
     def paper(cls) -> "ThreeViewConfig":
@@ -447,6 +453,15 @@ class ThreeViewDataset(Dataset):
         box = dzi_box(mask_to_box(mask), (H, W), rng if cfg.augment else None, pad=cfg.dzi_pad,
                       shift=cfg.dzi_shift, scale=cfg.dzi_scale)
         crop, Kq, A = crop_view(rgb, q.K, box, (H, W))
+        Rq_cam, tq_cam = Rq, np.asarray(q.t, np.float64)
+        if cfg.augment and cfg.inplane_rot_deg > 0:
+            # roll the query camera about its optical axis: the crop rotated about its centre, the pose and K
+            # of that rolled camera (the ground truth below follows the composed affine)
+            ang = rng.uniform(-cfg.inplane_rot_deg, cfg.inplane_rot_deg)
+            Ar, Rz, Kq = inplane_rotation(Kq, ang, ((W - 1) / 2.0, (H - 1) / 2.0))
+            A = compose_affine(Ar, A)
+            crop = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            Rq_cam, tq_cam = Rz @ Rq, Rz @ tq_cam
         img = crop.astype(np.float32) / 255.0
         if cfg.augment:
             img = self._photometric(img, rng)
@@ -454,7 +469,7 @@ class ThreeViewDataset(Dataset):
         valid_all = np.concatenate(t_mask, 0)
         gt = query_ground_truth(pts_all, valid_all, Rq, q.t, q.K, A, depth, mask, (H, W), cfg.stride,
                                 cfg.match_tol_px, max(cfg.visib_tol_mm, 0.01 * diameter))
-        ref = refinement_targets(Rq, q.t, Kq, rng, cfg.init_rot_deg, cfg.init_offset_px, cfg.init_zoom)
+        ref = refinement_targets(Rq_cam, tq_cam, Kq, rng, cfg.init_rot_deg, cfg.init_offset_px, cfg.init_zoom)
 
         def f32(x):
             return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
@@ -466,7 +481,7 @@ class ThreeViewDataset(Dataset):
             "template_kpts": f32(np.stack(t_kpts)),
             "template_pts3d": f32(np.stack(t_pts)),
             "template_mask": torch.from_numpy(np.stack(t_mask)),
-            "R": f32(Rq), "t": f32(q.t),
+            "R": f32(Rq_cam), "t": f32(tq_cam),
             "gt_match": torch.from_numpy(gt["gt_match"]),
             "gt_kpts": f32(gt["gt_kpts"]),
             "gt_visible": torch.from_numpy(gt["gt_visible"]),

@@ -40,7 +40,8 @@ def three_view_config(cfg: TrainConfig, augment: bool = True):
 
     base = ThreeViewConfig.paper() if cfg.model == "paper" else ThreeViewConfig.cpu_small()
     return dataclasses.replace(base, query_size=(cfg.crop, cfg.crop), template_size=(cfg.crop, cfg.crop),
-                               points_per_template=cfg.points_per_template, augment=augment)
+                               points_per_template=cfg.points_per_template, augment=augment,
+                               inplane_rot_deg=cfg.inplane_rot_deg)
 
 
 class ModelPoints:
@@ -110,6 +111,8 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
         train_set, val_set, points = build_datasets(cfg)
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
         model = build_model(cfg.model, use_kernels=cfg.use_kernels)
+        if cfg.init_weights:
+            model.load_weights(cfg.init_weights)
 
         def validate_fn(m, batches, device, autocast_dtype):
             return validate_posematcher(m, batches, device, points, cfg.pnp_reproj_px, cfg.pnp_iterations,

@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, help="learning rate at batch 8 (scaled linearly with the global batch)")
     p.add_argument("--seed", type=int)
     p.add_argument("--workers", type=int, help="DataLoader worker processes")
-    p.add_argument("--precision", choices=("fp32", "bf16"))
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"),
+                   help="auto: bf16 where the CPU has native bf16 (AMX / AVX512-BF16), else fp32")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = default)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"))
     p.add_argument("--ckpt-every", type=int, help="checkpoint every N steps (also at epoch ends)")

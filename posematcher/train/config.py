@@ -25,13 +25,15 @@ from typing import Any
 
 __all__ = ["TrainConfig", "PRESETS", "PRECISIONS", "RESUME_MUTABLE"]
 
-PRECISIONS = ("fp32", "bf16")
+from ..ops.cpu import PRECISIONS
+
 DEVICES = ("auto", "cpu", "cuda")
 
 # Fields that may differ between a run and its resumption: they do not change the optimisation trajectory.
 RESUME_MUTABLE = frozenset({"data", "out", "num_workers", "progress", "threads", "ckpt_every", "ckpt_minutes",
                             "keep_last", "log_every", "device", "val_data", "val_every", "val_max_samples",
-                            "val_batch_size", "pnp_reproj_px", "pnp_iterations"})
+                            "val_batch_size", "pnp_reproj_px", "pnp_iterations",
+                            "precision"})
 
 
 def _int(name: str, v: Any, lo: int = 0) -> None:
@@ -76,7 +78,13 @@ class TrainConfig:
         refine_weight: alpha of the loss ``Lc + Lf + alpha (Lz + L2d)`` (paper: 100; see
             :class:`posematcher.train.losses.LossConfig`).
         seed: seeds parameters, sampling order and every sample's augmentation.
-        precision: ``"fp32"`` or ``"bf16"`` (autocast of the forward pass; losses and the optimiser stay fp32).
+        precision: ``"fp32"``, ``"bf16"`` (autocast of the forward pass; losses and the optimiser stay fp32) or
+            ``"auto"``: bf16 where the CPU has native bf16 (AMX / AVX512-BF16), else fp32
+            (:func:`posematcher.ops.cpu.resolve_precision`; a resumed run may switch).
+        init_weights: start from these weights (a safetensors file of the same network; "" = random
+            initialisation); a resumed run takes its checkpoint's.
+        inplane_rot_deg: the query camera is rolled about its optical axis by U(-this, this) degrees
+            (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's sampling, no roll).
         channels_last: model and images in channels-last memory format (CPU convolutions).
         num_workers: DataLoader worker processes (0 = load in the training process).
         threads: torch intra-op threads per process (0 = torch's default).
@@ -116,6 +124,8 @@ class TrainConfig:
     refine_weight: float = 100.0
     seed: int = 0
     precision: str = "fp32"
+    init_weights: str = ""
+    inplane_rot_deg: float = 0.0
     channels_last: bool = False
     num_workers: int = 0
     threads: int = 0
@@ -138,7 +148,7 @@ class TrainConfig:
         for name in ("use_kernels", "channels_last", "find_unused_parameters", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
-        for name in ("data", "out", "split", "val_data"):
+        for name in ("data", "out", "split", "val_data", "init_weights"):
             if not isinstance(getattr(self, name), str):
                 raise TypeError(f"{name}: expected a path string, got {type(getattr(self, name)).__name__}")
         for name in ("epochs", "queries_per_object", "points_per_template", "batch_size", "lr_ref_batch",
@@ -158,6 +168,7 @@ class TrainConfig:
         _float("ckpt_minutes", self.ckpt_minutes, 0.0)
         _float("val_fraction", self.val_fraction, 0.0, 0.9)
         _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
+        _float("inplane_rot_deg", self.inplane_rot_deg, 0.0, 180.0)
         if (not isinstance(self.betas, tuple) or len(self.betas) != 2
                 or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in self.betas)):
             raise ValueError(f"betas: expected a tuple of two floats in [0, 1), got {self.betas!r}")
@@ -262,11 +273,10 @@ class TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Two CPU cores: batch 4 at 192 px with 512 points per template; 10 epochs; warm-up still 10 % of the steps;
-    # bf16 autocast on AMX with a channels-last model (with the C++ kernels 3.5 vs 1.45 samples per CPU-second in
-    # fp32 at 1 thread; the same loss curve as fp32 over 80 steps; bench/train_throughput.py) and one DataLoader
-    # worker decoding the cached renders.
+    # bf16 autocast where the CPU has native bf16 ("auto": AMX / AVX512-BF16, fp32 elsewhere; docs/training.md has
+    # the throughput of both), a channels-last model and one DataLoader worker decoding the cached renders.
     "cpu_small": TrainConfig(model="cpu_small", epochs=10, crop=192, points_per_template=512, batch_size=4,
-                             precision="bf16", channels_last=True, num_workers=1, val_max_samples=64,
+                             precision="auto", channels_last=True, num_workers=1, val_max_samples=64,
                              val_batch_size=4,
                              ckpt_every=200, ckpt_minutes=10.0),
 }

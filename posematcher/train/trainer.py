@@ -36,6 +36,7 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from ..ops.cpu import resolve_precision
 from .checkpoint import (atomic_write_text, capture_rng, latest_checkpoint, list_checkpoints, load_checkpoint,
                          restore_rng, rng_from_json, rng_to_json, save_checkpoint)
 from .config import RESUME_MUTABLE, TrainConfig
@@ -172,7 +173,8 @@ class Trainer:
         full = config.epochs * self.steps_per_epoch
         self.total_steps = min(full, config.max_steps) if config.max_steps else full
         self.scheduler = WarmupCosine(self.optimizer, self.total_steps, config.warmup, config.min_lr_ratio)
-        self.autocast_dtype = torch.bfloat16 if config.precision == "bf16" else None
+        self.precision = resolve_precision(config.precision)
+        self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
 
         self.step = 0
         self.epoch = 0

@@ -1,0 +1,48 @@
+"""What this CPU computes natively, for choosing a precision (one home for the trainer and the estimator).
+
+bf16 autocast pays only where the CPU has bf16 matrix instructions (Intel AMX ``amx_bf16`` or ``avx512_bf16``):
+on an AVX2-only CPU, oneDNN emulates them and a bf16 training step is an order of magnitude slower than fp32
+(measurements in ``docs/training.md``).  ``"auto"`` resolves to ``"bf16"`` only where they exist.
+
+Example:
+    >>> resolve_precision("fp32")
+    'fp32'
+    >>> resolve_precision("auto") in ("fp32", "bf16")
+    True
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+__all__ = ["PRECISIONS", "cpu_flags", "has_native_bf16", "resolve_precision"]
+
+PRECISIONS = ("auto", "fp32", "bf16")
+_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_flags() -> frozenset[str]:
+    """The ``flags`` of ``/proc/cpuinfo``'s first processor (empty where there is no such file)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def has_native_bf16() -> bool:
+    """Whether the CPU has bf16 matrix instructions (AMX-BF16 or AVX512-BF16)."""
+    return any(f in cpu_flags() for f in _BF16_FLAGS)
+
+
+def resolve_precision(precision: str, name: str = "precision") -> str:
+    """``"fp32"`` / ``"bf16"`` as given; ``"auto"`` -> ``"bf16"`` on a CPU with native bf16, else ``"fp32"``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"{name}: expected one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if has_native_bf16() else "fp32"
+    return precision
