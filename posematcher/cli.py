@@ -234,16 +234,16 @@ def add_demo(sub) -> None:
                                                    "initialisation with a notice)")
     p.add_argument("--refs", type=int, default=60, help="reference views (default 60)")
     p.add_argument("--queries", type=int, default=12, help="query views (default 12)")
-    p.add_argument("--points", type=int, default=4096, help="template points (default 4096)")
+    p.add_argument("--points", type=int, default=None, help="template points (default: the weights' setting)")
     p.add_argument("--size", type=_size, default=(320, 240), help="render WIDTHxHEIGHT (default 320x240)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--retrieval-views", type=int, default=None,
                    help="second pass on the K best reference views' points (0 = the paper's single pass; default: "
-                        "the demo's setting for the shipped weights)")
+                        "the weights' setting)")
     p.add_argument("--match-threshold", type=float, default=None,
-                   help="coarse match confidence threshold (default: the demo's setting for the shipped weights)")
+                   help="coarse match confidence threshold (default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
-                   help="refinement after PnP (default: the demo's setting for the shipped weights, none)")
+                   help="refinement after PnP (default: the weights' setting)")
     p.add_argument("--no-sift", action="store_true", help="skip the SIFT baseline")
     p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -288,11 +288,11 @@ def add_build_template(sub) -> None:
     p.add_argument("--obj-id", type=int, required=True, help="object id")
     p.add_argument("--split", default="train", help="reference split (default: train)")
     p.add_argument("--out", required=True, help="output .safetensors file")
-    p.add_argument("--points", type=int, default=16384, help="point budget (default 16384)")
+    p.add_argument("--points", type=int, default=None, help="point budget (default: the weights' setting)")
     p.add_argument("--view-percent", type=float, default=100.0,
                    help="percentage of the views, farthest-point sampled over orientations (default 100)")
     p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="keypoint sampling")
-    p.add_argument("--crop", type=int, default=256, help="template crop size (default 256)")
+    p.add_argument("--crop", type=int, default=None, help="template crop size (default: the weights' setting)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     _network_flags(p, template=True)
@@ -317,12 +317,37 @@ def _run_build_template(args) -> int:
 # ----------------------------------------------------------------------------------------------- estimate
 
 def _estimator_flags(p) -> None:
-    """EstimatorConfig's opt-in inference flags (estimate, evaluate)."""
-    p.add_argument("--retrieval-views", type=int, default=0,
+    """EstimatorConfig's inference flags (estimate, evaluate); None = the setting recorded with the weights."""
+    p.add_argument("--retrieval-views", type=int, default=None,
                    help="0: match the whole template (the paper); K: a second pass on the points of the K best-"
-                        "scoring reference views")
+                        "scoring reference views (default: the weights' setting)")
+    p.add_argument("--rotations", type=_angles, default=None, metavar="DEG,DEG,...",
+                   help="in-plane rotation hypotheses of the query crop in degrees, the one with the most PnP "
+                        "inliers wins (0 = one pass; default: the weights' setting)")
+    p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
+                   help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
+                        "(default: the weights' setting)")
+    p.add_argument("--crop-size", type=int, default=None, help="query crop size (default: the weights' setting)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                    help="network precision of the estimator (bf16: CPU autocast; default fp32)")
+
+
+def _angles(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated degrees such as 0,90,180,270, got {text!r}")
+    if not vals:
+        raise argparse.ArgumentTypeError(f"expected at least one angle, got {text!r}")
+    return vals
+
+
+def _estimator_kw(args) -> dict:
+    """The estimator settings given on the command line (the others come with the weights)."""
+    kw = {k: getattr(args, k) for k in ("retrieval_views", "rotations", "refine", "crop_size")
+          if getattr(args, k) is not None}
+    kw["precision"] = args.precision
+    return kw
 
 
 def add_estimate(sub) -> None:
@@ -336,9 +361,7 @@ def add_estimate(sub) -> None:
     p.add_argument("--camera", default=None, help="intrinsics JSON: BOP camera.json, {cam_K: [9]} or {K: 3x3}")
     p.add_argument("--bbox", type=_floats(4, "x,y,w,h"), default=None,
                    help="object box x,y,w,h in pixels (default: the whole image)")
-    p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
     p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
-    p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d", help="refinement (default 3d)")
     _estimator_flags(p)
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
@@ -359,13 +382,12 @@ def _run_estimate(args) -> int:
     tpl = Template.load(args.template)
     ov = {"fine": {"enabled": True}} if args.refine == "2d" else None
     est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels, overrides=ov,
-                        crop_size=args.crop_size, reproj_px=args.reproj_px, refine=args.refine,
-                        retrieval_views=args.retrieval_views, precision=args.precision)
+                        reproj_px=args.reproj_px, **_estimator_kw(args))
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
            "n_matches": res.n_matches, "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
-           "reason": res.reason, "timings_ms": {k: round(v, 2) for k, v in res.timings.items()},
+           "reason": res.reason, "rotation_deg": res.rotation_deg, "timings_ms": {k: round(v, 2) for k, v in res.timings.items()},
            "obj_id": tpl.obj_id}
     text = json.dumps(out, indent=1)
     print(text)
@@ -400,7 +422,7 @@ def add_evaluate(sub) -> None:
     p.add_argument("--detections", default=None,
                    help="boxes: a BOP detections JSON, or 'gt' (default: the dataset's detections named in its "
                         "dataset_info.json, else the ground-truth visible boxes)")
-    p.add_argument("--points", type=int, default=16384, help="template points (default 16384)")
+    p.add_argument("--points", type=int, default=None, help="template points (default: the weights' setting)")
     p.add_argument("--template-percent", type=float, default=100.0,
                    help="percentage of reference views (10/25/50/75/100; farthest-point over orientations)")
     p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="template keypoint sampling")
@@ -408,10 +430,9 @@ def add_evaluate(sub) -> None:
                    help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")
     _estimator_flags(p)
     p.add_argument("--match-threshold", type=float, default=None,
-                   help="coarse match confidence threshold in [0, 1) (default: the network's, 0.1)")
-    p.add_argument("--refine", choices=("3d", "2d", "none"), default="3d",
-                   help="3d: PnP + 3D refinement (default); 2d: PnP on the 2D fine matcher's keypoints; none")
-    p.add_argument("--crop-size", type=int, default=256, help="query crop size (default 256)")
+                   help="coarse match confidence threshold in [0, 1) (default: the network's)")
+    p.add_argument("--template-crop", type=int, default=None,
+                   help="template crop size (default: the weights' setting)")
     p.add_argument("--reproj-px", type=float, default=None, help="PnP RANSAC threshold, crop pixels")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--viz", default=None, metavar="DIR", help="write visualisation PNGs here")
@@ -433,7 +454,7 @@ def _run_evaluate(args) -> int:
                      weights=args.weights, use_kernels=not args.no_kernels, template_points=args.points,
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
                      match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
-                     precision=args.precision,
+                     precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
                      refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)

@@ -63,18 +63,8 @@ def _describe(obj) -> str:
     return f"{obj.name} ({obj.diameter:.0f} mm, {kind}{held})"
 
 
-# Inference settings of the demo, chosen for the shipped weights on the validation objects' benchmark
-# (scripts/make_val_benchmark.py; docs/training.md): the paper's single pass over the whole template finds no
-# match above the threshold with these weights, a second pass on the best views' points does.
-DEMO_RETRIEVAL_VIEWS = 3
-DEMO_MATCH_THRESHOLD = 0.05
-# The shipped weights' 3D refiner is undertrained: on the validation objects it turns 8 PnP poses within 0.1 d
-# into 3 (docs/training.md), so the demo reports the PnP pose ("none"); "3d" is the paper's pipeline.
-DEMO_REFINE = "none"
-
-
 def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT_OBJECT, weights: str | None = None,
-             refs: int = 60, queries: int = 12, points: int = 4096, size: tuple[int, int] = (320, 240),
+             refs: int = 60, queries: int = 12, points: int | None = None, size: tuple[int, int] = (320, 240),
              seed: int = 0, use_kernels: bool = True, sift: bool = True, progress: bool = True,
              retrieval_views: int | None = None, match_threshold: float | None = None, refine: str | None = None,
              log: Callable[[str], None] = print) -> dict:
@@ -101,11 +91,10 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
     if path is None and weights is None:
         log(f"note: {caught[0].message if caught else NO_WEIGHTS_NOTICE}")
     w = "random" if path is None else str(path)
-    log(f"[2/3] template ({points} points) + pose estimation of {queries} queries (weights: "
-        f"{'random init' if path is None else path}; second pass on the "
-        f"{DEMO_RETRIEVAL_VIEWS if retrieval_views is None else retrieval_views} best views, match threshold "
-        f"{DEMO_MATCH_THRESHOLD if match_threshold is None else match_threshold}, refinement "
-        f"{DEMO_REFINE if refine is None else refine})")
+    log(f"[2/3] template + pose estimation of {queries} queries (weights: "
+        f"{'random init' if path is None else path}; inference settings: those recorded with the weights"
+        + ("" if points is None and retrieval_views is None and match_threshold is None and refine is None
+           else ", with the flags given") + ")")
 
     def show(rec: dict) -> None:
         d, add = rec["diameter"], "ADD-S" if rec["symmetric"] else "ADD  "
@@ -117,11 +106,9 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
                 f"{rec['n_matches']} matches ({rec['n_inliers']} inliers), {1e3 * rec['time']:.0f} ms")
 
     viz = out / "viz"
-    rv = DEMO_RETRIEVAL_VIEWS if retrieval_views is None else retrieval_views
-    th = DEMO_MATCH_THRESHOLD if match_threshold is None else match_threshold
     cfg = EvalConfig(method="posematcher", weights=w, use_kernels=use_kernels, template_points=points,
-                     viz_dir=str(viz), viz_max=queries, seed=seed, retrieval_views=rv, match_threshold=th,
-                     refine=DEMO_REFINE if refine is None else refine)
+                     viz_dir=str(viz), viz_max=queries, seed=seed, retrieval_views=retrieval_views,
+                     match_threshold=match_threshold, refine=refine)
     summary = evaluate(out / "data", out / "eval", cfg, progress=progress, on_query=show)
     rate = summary["mean"]["add_s_01d"]
     log(f"posematcher: ADD(-S)@0.1d = {100 * rate:.1f} % of {summary['n_queries']} queries, "

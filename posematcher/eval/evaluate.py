@@ -48,18 +48,20 @@ class EvalConfig:
     detections: str | None = None           # a detections JSON, "gt", or None = the dataset's (else gt)
     weights: str | None = None
     use_kernels: bool = True
-    template_points: int = 16384
+    # None below: the setting recorded with the weights (posematcher.pose.weights.inference_settings)
+    template_points: int | None = None
     template_percent: float = 100.0
     sampling: str = "uniform"
-    template_crop: int = 256
+    template_crop: int | None = None
     prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
-    match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's, 0.1)
-    retrieval_views: int = 0                # > 0: second pass on the best views' points (EstimatorConfig)
+    match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's)
+    retrieval_views: int | None = None      # > 0: second pass on the best views' points (EstimatorConfig)
     precision: str = "fp32"                 # the estimator's network precision: "fp32" | "bf16" (EstimatorConfig)
-    refine: str = "3d"
+    refine: str | None = None               # "3d" | "2d" | "none"
+    rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
-    crop_size: int = 256
+    crop_size: int | None = None
     reproj_px: float | None = None          # None = the method's default
     seed: int = 0
     viz_dir: str | None = None
@@ -75,15 +77,31 @@ class EvalConfig:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
         from ..pose.estimator import EstimatorConfig
 
-        EstimatorConfig(retrieval_views=self.retrieval_views, precision=self.precision)   # its checks, its messages
+        given = {k: getattr(self, k) for k in ("retrieval_views", "rotations", "crop_size", "refine")
+                 if getattr(self, k) is not None}
+        EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
         if self.max_queries is not None and self.max_queries < 1:
             raise ValueError(f"max_queries: expected >= 1, got {self.max_queries!r}")
         if self.layer not in (None, "io", "onepose"):
             raise ValueError(f"layer: expected 'io' or 'onepose', got {self.layer!r}")
-        if self.refine not in ("3d", "2d", "none"):
-            raise ValueError(f"refine: expected '3d', '2d' or 'none', got {self.refine!r}")
+        for name in ("template_points", "template_crop"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+
+    def resolved(self, model=None) -> "EvalConfig":
+        """This config with every None setting taken from ``model``'s weights
+        (:func:`posematcher.pose.weights.inference_settings`; their fallbacks without a model)."""
+        from ..pose.weights import inference_settings
+
+        rec = inference_settings(model)
+        ch = {k: rec[k] for k in ("template_points", "template_crop", "retrieval_views", "refine", "crop_size")
+              if getattr(self, k) is None}
+        if self.rotations is None:
+            ch["rotations"] = tuple(float(a) for a in rec["rotations"])
+        return dataclasses.replace(self, **ch)
 
 
 def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:
@@ -256,6 +274,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     if cfg.method == "posematcher":
         model, wid = load_model(cfg.weights, use_kernels=cfg.use_kernels, overrides=ov)
         log(f"network {model.config.name} ({wid}), kernels {'on' if cfg.use_kernels else 'off'}")
+    cfg = cfg.resolved(model)
     tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
     records: list[dict] = []
     per_obj: dict[int, dict] = {}
@@ -305,7 +324,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                                          crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
-                        "retrieval_views": cfg.retrieval_views, "precision": cfg.precision}
+                        "retrieval_views": cfg.retrieval_views, "precision": cfg.precision,
+                        "rotations": cfg.rotations}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

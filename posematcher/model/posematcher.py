@@ -87,6 +87,9 @@ class PoseMatcher(nn.Module):
     * ``prune_idx``: list (one per pruning) of int64 ``[B, M_l]`` original indices kept after it;
       ``kept_idx [B, M_L]`` (original indices, ascending) and ``kept_mask [B, M_L]`` of the matched set.
     * ``conf_matrix [B, Nc, M_L]`` (dense only): the dual-softmax confidences, with gradient.
+    * ``layer_conf`` (training with dense only): one dict per pruning, ``conf_matrix [B, Nc, M_l]`` (with
+      gradient; its column sums are the pruning score), ``kept_idx`` / ``kept_mask [B, M_l]`` of the points it
+      scores (original indices) -- for a loss on the pruning score.
     * ``obj_score [B, M_L]``: confidence summed over the image at the last layer.
     * ``match_batch``, ``match_idx_i`` (coarse cell, row-major), ``match_idx_o`` (original index),
       ``match_idx_kept`` (index into ``kept_idx``): int64 ``[Km]``; ``match_conf [Km]``; ``match_kpts2d_c
@@ -138,6 +141,9 @@ class PoseMatcher(nn.Module):
                 if p.dim() > 1:
                     nn.init.xavier_uniform_(p)  # LoFTR's transformer initialisation
         self._use_kernels = bool(use_kernels)
+        # inference settings recorded with the weights (crop size, template points, rotations, ...: the keys of
+        # posematcher.pose.weights.INFERENCE_KEYS); saved and loaded with them, read by the pose estimator
+        self.inference: dict[str, Any] = {}
 
     # ---- kernel switch -------------------------------------------------------------------------------------
     @property
@@ -158,11 +164,17 @@ class PoseMatcher(nn.Module):
 
     # ---- weights -------------------------------------------------------------------------------------------
     def save_weights(self, path: str | Path) -> None:
-        """Writes the state dict to a safetensors file, with the config JSON in its metadata."""
+        """Writes the state dict to a safetensors file, with the config JSON (and :attr:`inference`, the
+        inference settings, when set) in its metadata."""
+        import json
+
         from safetensors.torch import save_file
 
         sd = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        save_file(sd, str(path), metadata={"config": self.config.to_json(indent=None)})
+        meta = {"config": self.config.to_json(indent=None)}
+        if self.inference:
+            meta["inference"] = json.dumps(self.inference, sort_keys=True)
+        save_file(sd, str(path), metadata=meta)
 
     def load_weights(self, path: str | Path) -> None:
         """Loads a safetensors state dict (strict); a config in its metadata must equal this model's."""
@@ -183,6 +195,9 @@ class PoseMatcher(nn.Module):
         if missing or unexpected:
             raise ValueError(f"weights: {str(p)!r} does not fit this model: missing {missing[:5]}, unexpected "
                              f"{unexpected[:5]}")
+        import json
+
+        self.inference = json.loads(meta["inference"]) if "inference" in meta else {}
 
     # ---- template features ---------------------------------------------------------------------------------
     def extract_template_features(self, images: torch.Tensor, kpts: torch.Tensor) -> dict:
@@ -463,6 +478,7 @@ class PoseMatcher(nn.Module):
         idx = torch.arange(M, device=pts.device).expand(B, M)
         m_cur = mask
         prune_idx = []
+        layer_conf: list[dict] = []
         L = len(self.layers)
         for li, layer in enumerate(self.layers):
             mo = None if bool(m_cur.all()) else m_cur  # no mask = the ops' unmasked fast path
@@ -472,7 +488,15 @@ class PoseMatcher(nn.Module):
                 x_i, x_o = layer(x_i, x_o, None, mo)
             if li == L - 1:
                 break
-            score = self.coarse_matcher.obj_score(x_i, x_o, None, mo, dense=dense).float()
+            if self.training and dense:
+                # the dense P of this layer, with gradient: its column sums rank the pruning, and the loss may
+                # supervise it (``layer_conf``; PoseMatcherLoss's prune_weight)
+                cmat = self.coarse_matcher
+                P_l = run_fp32(ops.dual_softmax_dense, x_i, x_o, cmat.temperature, None, mo, scale=cmat.scale)
+                layer_conf.append({"conf_matrix": P_l, "kept_idx": idx, "kept_mask": m_cur})
+                score = P_l.detach().sum(dim=1).float()
+            else:
+                score = self.coarse_matcher.obj_score(x_i, x_o, None, mo, dense=dense).float()
             score = score.masked_fill(~m_cur, float("-inf"))
             if use_gt_prune:
                 score = torch.where(gt_hit.gather(1, idx) & m_cur, score + _GT_BONUS, score)
@@ -494,6 +518,8 @@ class PoseMatcher(nn.Module):
         }
         if "conf_matrix" in cm:
             out["conf_matrix"] = cm["conf_matrix"]
+        if layer_conf:
+            out["layer_conf"] = layer_conf
 
         if self.fine_matcher is not None:
             fb, fi, fk = m.batch, m.idx_i, m.idx_o

@@ -3,11 +3,20 @@
 Pipeline of :meth:`PoseEstimator.estimate` (timings of each stage in ``PoseResult.timings``, milliseconds):
 
 1. ``crop``: box zoom-in (CDPN style, as in training): the square ``bbox`` (or the whole image) padded by
-   ``crop_pad`` is resized to ``crop_size`` (default 256); ``K`` is updated to the crop.
+   ``crop_pad`` is resized to ``crop_size``; ``K`` is updated to the crop.
 2. ``model``: the network on the crop against the template: backbone, IO-Layers with pruning, coarse matches
    (fine-refined when the model has the 2D fine matcher and ``refine`` is ``"2d"``).
 3. ``pnp``: EPnP RANSAC + Levenberg-Marquardt on the 2D-3D matches (:func:`~posematcher.pose.solve_pnp`).
 4. ``refine``: 3D refinement (:meth:`PoseMatcher.refine`, centroid offset + zoom) of the PnP pose.
+
+With several in-plane ``rotations`` (hypotheses of the query's roll relative to the reference views), stages 2-4
+run once per hypothesis on the crop rotated about its centre -- the view of the camera rolled about its optical
+axis (:func:`~posematcher.data.geometry.inplane_rotation`), so the pose of each is exact -- and the hypothesis
+with the most PnP inliers wins (ties: more matches); its pose is rolled back to the query camera.  The
+template's object cache is shared by all hypotheses.
+
+The defaults of :class:`EstimatorConfig` come with the weights (:func:`~posematcher.pose.weights.inference_settings`:
+the settings the run was trained and validated with); keywords override them.
 
 Fewer than 4 matches or a failed PnP give ``R = t = None`` and a ``reason``; never an exception (bad *inputs*,
 e.g. a wrong image shape, are ValueErrors).  The C++ kernels are used by default (``use_kernels=True``).
@@ -20,6 +29,7 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, check_K
+from ..data.geometry import apply_affine, check_K, compose_affine, inplane_rotation
 from ..data.three_view import crop_view, dzi_box
 from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
@@ -53,6 +63,7 @@ class PoseResult:
         timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``).
         reason: None on success, else why there is no pose.
         R_init, t_init: the pose before 3D refinement (equal to ``R, t`` when refinement is off).
+        rotation_deg: the in-plane rotation hypothesis that gave the pose (degrees; 0 with one hypothesis).
     """
     R: np.ndarray | None
     t: np.ndarray | None
@@ -63,6 +74,7 @@ class PoseResult:
     reason: str | None = None
     R_init: np.ndarray | None = None
     t_init: np.ndarray | None = None
+    rotation_deg: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -73,8 +85,10 @@ class PoseResult:
 class EstimatorConfig:
     """Inference settings of :class:`PoseEstimator` (the network's own settings live in its config).
 
+    The field defaults here are the fallbacks; :meth:`for_model` takes the ones recorded with the weights.
+
     Attributes:
-        crop_size: side of the square query crop (multiple of 8; training used 256 for the paper model).
+        crop_size: side of the square query crop (multiple of 8; the weights record their training crop).
         crop_pad: the crop is the box's longer side x this (training's dynamic zoom-in used 1.5).
         reproj_px: PnP RANSAC inlier threshold, crop pixels (a coarse cell is 8 px).
         ransac_iters, ransac_confidence: RANSAC settings.
@@ -96,6 +110,11 @@ class EstimatorConfig:
             matches the query against the points of the ``k`` best views only (the template's point budget
             over ``k`` views: a density close to training's two templates, and fewer look-alike points from
             far views competing in the dual softmax).  Costs a second, smaller forward pass.
+        rotations: in-plane rotation hypotheses of the query crop, degrees (``(0.0,)``: one pass, the paper).
+            Each runs the network, PnP and refinement on the crop rotated about its centre; the one with the
+            most PnP inliers gives the pose (see the module docstring).  Reference views rendered or captured
+            at one roll meet queries at any roll: ``(0, 90, 180, 270)`` leaves at most 45 degrees to the
+            network (trained with ``inplane_rot_deg``).  Costs one pass each.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -107,6 +126,7 @@ class EstimatorConfig:
     cache_object: bool = True
     precision: str = "fp32"
     retrieval_views: int = 0
+    rotations: tuple[float, ...] = (0.0,)
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -128,6 +148,30 @@ class EstimatorConfig:
                 or self.retrieval_views < 0:
             raise ValueError(f"retrieval_views: expected an int >= 0 (0 = the whole template), got "
                              f"{self.retrieval_views!r}")
+        rot = self.rotations
+        if isinstance(rot, (list, np.ndarray)):
+            rot = tuple(rot)
+        if not isinstance(rot, tuple) or not rot or not all(
+                isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in rot):
+            raise ValueError(f"rotations: expected a non-empty tuple of finite angles in degrees, e.g. "
+                             f"(0.0, 90.0, 180.0, 270.0), got {rot!r}")
+        object.__setattr__(self, "rotations", tuple(float(a) for a in rot))
+
+    @classmethod
+    def for_model(cls, model=None, **changes) -> "EstimatorConfig":
+        """The settings recorded with ``model``'s weights (:func:`~posematcher.pose.weights.inference_settings`),
+        then ``changes``."""
+        from .weights import inference_settings
+
+        rec = inference_settings(model)
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = set(changes) - names
+        if bad:
+            raise TypeError(f"EstimatorConfig: unknown settings {sorted(bad)} (expected some of {sorted(names)})")
+        base = {k: v for k, v in rec.items() if k in names}
+        if "rotations" in base:
+            base["rotations"] = tuple(float(a) for a in base["rotations"])
+        return cls(**{**base, **changes})
 
 
 def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -154,6 +198,22 @@ def _failure(reason: str, n: int, matches: dict, timings: dict) -> PoseResult:
     return PoseResult(None, None, 0.0, n, matches, timings, reason)
 
 
+def _rank(res: PoseResult) -> tuple[int, int]:
+    """Order of rotation hypotheses: a pose before none, then PnP inliers, then matches."""
+    inl = res.matches.get("inliers")
+    return (int(res.ok), int(np.count_nonzero(inl)) if res.ok and inl is not None else -1, res.n_matches)
+
+
+def _roll_back(res: PoseResult, Rz: np.ndarray, deg: float) -> PoseResult:
+    """A result in the camera rolled by ``Rz`` (``x_rolled = Rz x_cam``) expressed in the query camera."""
+    def back(R, t):
+        return (None, None) if R is None else (Rz.T @ R, Rz.T @ t)
+
+    R, t = back(res.R, res.t)
+    R0, t0 = back(res.R_init, res.t_init)
+    return dataclasses.replace(res, R=R, t=t, R_init=R0, t_init=t0, rotation_deg=deg)
+
+
 class PoseEstimator:
     """Estimates an object's pose in query images from its :class:`Template`.
 
@@ -165,7 +225,8 @@ class PoseEstimator:
         use_kernels: the C++ kernel path (default) or the pure-torch references.
         model: an already built :class:`PoseMatcher` (skips ``weights``; its backbone must match the template's;
             its ``use_kernels`` is set to ``use_kernels``).
-        config: an :class:`EstimatorConfig` (or pass its fields as keywords, e.g. ``crop_size=192``).
+        config: an :class:`EstimatorConfig`; by default the settings recorded with the weights
+            (:meth:`EstimatorConfig.for_model`).  Keywords change fields of either, e.g. ``crop_size=192``.
         overrides: network config changes on top of the template's, e.g. ``{"transformer": {"prune_keep":
             (0.3, 0.3)}}`` (pruning ablation) or ``{"fine": {"enabled": True}}`` (2D refinement).
     """
@@ -180,14 +241,9 @@ class PoseEstimator:
             template = Template.load(template)
         if not isinstance(template, Template):
             raise TypeError(f"template: expected a Template or a path to one, got {type(template).__name__}")
-        if config is None:
-            config = EstimatorConfig(**config_kw)
-        elif config_kw:
-            import dataclasses
-
-            config = dataclasses.replace(config, **config_kw)
+        if config is not None and not isinstance(config, EstimatorConfig):
+            raise TypeError(f"config: expected an EstimatorConfig, got {type(config).__name__}")
         self.template = template
-        self.config = config
         tcfg = template.model_config
         if model is None:
             cfg = apply_overrides(tcfg, overrides)
@@ -203,6 +259,9 @@ class PoseEstimator:
                 raise ValueError("overrides: give either a model or overrides, not both")
             model.use_kernels = bool(use_kernels)
             self.weights_id = "unnamed"
+        config = EstimatorConfig.for_model(model, **config_kw) if config is None else \
+            dataclasses.replace(config, **config_kw)
+        self.config = config
         if model.config.backbone != tcfg.backbone:
             raise ValueError(f"model: its backbone {model.config.backbone} differs from the template's "
                              f"{tcfg.backbone}; the template's features come from another network")
@@ -229,10 +288,39 @@ class PoseEstimator:
         cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        crop, Kc, A = zoom_crop(rgb, K, bbox, cfg.crop_size, cfg.crop_pad)
-        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+        S = cfg.crop_size
+        crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
         tm["crop"] = (time.perf_counter() - t0) * 1e3
+        best = None
+        for deg in cfg.rotations:
+            if float(deg) % 360.0 == 0.0:
+                res = self._estimate_crop(crop, Kc, A)
+            else:
+                t0 = time.perf_counter()
+                Ar, Rz, Kr = inplane_rotation(Kc, float(deg), ((S - 1) / 2.0, (S - 1) / 2.0))
+                Arot = compose_affine(Ar, A)
+                import cv2
 
+                crop_r = cv2.warpAffine(rgb, Arot, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                t_rot = (time.perf_counter() - t0) * 1e3
+                res = _roll_back(self._estimate_crop(crop_r, Kr, Arot), Rz, float(deg))
+                res.timings["crop"] = res.timings.get("crop", 0.0) + t_rot
+            for k, v in res.timings.items():
+                tm[k] = tm.get(k, 0.0) + v
+            if best is None or _rank(res) > _rank(best):
+                best = res
+        best.timings.clear()
+        best.timings.update(tm)
+        best.timings["hypotheses"] = float(len(cfg.rotations))
+        best.timings["total"] = (time.perf_counter() - t_all) * 1e3
+        return best
+
+    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray) -> PoseResult:
+        """Network, PnP and refinement on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop
+        affine ``A``); the pose is that of the camera ``K_crop`` describes."""
+        cfg = self.config
+        tm: dict[str, float] = {}
+        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
         t0 = time.perf_counter()
         with torch.inference_mode(), self._autocast():
             pred = self.model({"image": x, **self._obj, **self._object_cache()})
@@ -248,9 +336,7 @@ class PoseEstimator:
         tidx = pred["match_idx_o"]
         tidx = (tidx if sel is None else sel[tidx]).numpy()
         tm["model"] = (time.perf_counter() - t0) * 1e3
-        res = self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
-        res.timings["total"] = (time.perf_counter() - t_all) * 1e3
-        return res
+        return self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
 
     def view_scores(self, pred: dict) -> torch.Tensor:
         """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a

@@ -223,8 +223,8 @@ def _split_budget(total: int, n: int) -> list[int]:
 
 
 def build_template(views: ReferenceViews, model=None, weights: str | Path | None = None, *,
-                   max_points: int = 16384, sampling: str = "uniform", view_percent: float = 100.0,
-                   crop_size: int = 256, crop_pad: float = 1.2, batch_size: int = 8, seed: int = 0,
+                   max_points: int | None = None, sampling: str = "uniform", view_percent: float = 100.0,
+                   crop_size: int | None = None, crop_pad: float | None = None, batch_size: int = 8, seed: int = 0,
                    use_kernels: bool = True, overrides: Mapping[str, Mapping[str, Any]] | None = None,
                    progress: bool = False, weights_id: str | None = None) -> Template:
     """Builds a :class:`Template` from posed reference views.
@@ -234,7 +234,10 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
             ``name`` go into the metadata).
         model: a :class:`PoseMatcher` to use (then pass ``weights_id`` to name its weights), or None to load one
             with ``weights`` (:mod:`posematcher.pose.weights`), ``use_kernels`` and ``overrides``.
-        max_points: the point budget (paper: 16k), spread evenly over the views.
+        max_points: the point budget (paper: 16k), spread evenly over the views.  This and ``crop_size`` /
+            ``crop_pad`` default (None) to the settings recorded with the weights
+            (:func:`~posematcher.pose.weights.inference_settings`: ``template_points``, ``template_crop``,
+            ``template_crop_pad``).
         sampling: ``"uniform"`` (random mask pixels) or ``"fps"`` (farthest-point in each view).
         view_percent: use this percentage of the views, chosen by farthest-point sampling over orientations
             (the paper's template-count ablation); the budget is spread over the chosen views.
@@ -242,10 +245,20 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         batch_size: views per backbone call.  seed: the keypoint sampling's seed.  progress: a progress bar.
     """
     from ..model import PoseMatcher
-    from .weights import load_model
+    from .weights import inference_settings, load_model
 
     if not isinstance(views, ReferenceViews):
         raise TypeError(f"views: expected ReferenceViews, got {type(views).__name__}")
+    if model is None:
+        model, weights_id = load_model(weights, use_kernels=use_kernels, overrides=overrides)
+    elif not isinstance(model, PoseMatcher):
+        raise TypeError(f"model: expected a PoseMatcher, got {type(model).__name__}")
+    elif weights_id is None:
+        weights_id = "unnamed"
+    rec = inference_settings(model)
+    max_points = rec["template_points"] if max_points is None else max_points
+    crop_size = rec["template_crop"] if crop_size is None else crop_size
+    crop_pad = rec["template_crop_pad"] if crop_pad is None else crop_pad
     if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 1:
         raise ValueError(f"max_points: expected an int >= 1, got {max_points!r}")
     if sampling not in SAMPLINGS:
@@ -254,12 +267,6 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         raise ValueError(f"crop_size: expected a positive multiple of 8, got {crop_size!r}")
     if not crop_pad > 0:
         raise ValueError(f"crop_pad: expected > 0, got {crop_pad!r}")
-    if model is None:
-        model, weights_id = load_model(weights, use_kernels=use_kernels, overrides=overrides)
-    elif not isinstance(model, PoseMatcher):
-        raise TypeError(f"model: expected a PoseMatcher, got {type(model).__name__}")
-    elif weights_id is None:
-        weights_id = "unnamed"
     was_training = model.training
     model.eval()
     t0 = time.perf_counter()

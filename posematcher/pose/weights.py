@@ -26,8 +26,8 @@ import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "resolve_weights", "weights_id",
-           "load_model", "apply_overrides", "config_of_weights"]
+__all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "INFERENCE_DEFAULTS", "resolve_weights",
+           "weights_id", "load_model", "apply_overrides", "config_of_weights", "inference_settings"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_small.safetensors"
 NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is missing): using a seeded random "
@@ -41,6 +41,32 @@ INFERENCE_FIELDS: dict[str, tuple[str, ...]] = {
     "coarse": ("threshold",),
     "refiner": ("num_matches", "pad_gt"),
 }
+
+
+# Inference settings that travel with the weights (``PoseMatcher.inference``, the ``"inference"`` metadata of the
+# file, chosen on the validation objects of the run: docs/training.md).  These values apply where a file records
+# none (random weights, files from before).  The coarse match threshold travels in the network config itself.
+INFERENCE_DEFAULTS: dict[str, Any] = {
+    "crop_size": 256,            # query crop side (EstimatorConfig.crop_size)
+    "crop_pad": 1.5,             # query crop = box x this (EstimatorConfig.crop_pad)
+    "refine": "3d",              # EstimatorConfig.refine
+    "retrieval_views": 0,        # EstimatorConfig.retrieval_views
+    "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
+    "template_crop": 256,        # reference crop side (build_template's crop_size)
+    "template_crop_pad": 1.2,    # build_template's crop_pad
+    "template_points": 16384,    # build_template's max_points
+}
+
+
+def inference_settings(model=None) -> dict[str, Any]:
+    """:data:`INFERENCE_DEFAULTS` updated with the settings recorded with ``model``'s weights (its
+    ``inference`` attribute; unknown keys are ignored, lists become tuples)."""
+    rec = dict(getattr(model, "inference", None) or {})
+    out = dict(INFERENCE_DEFAULTS)
+    for k in INFERENCE_DEFAULTS:
+        if k in rec:
+            out[k] = tuple(rec[k]) if isinstance(rec[k], list) else rec[k]
+    return out
 
 
 def resolve_weights(weights: str | Path | None) -> Path | None:
@@ -168,4 +194,22 @@ def load_model(weights: str | Path | None = None, preset: str = "cpu_small", use
         model.load_state_dict(load_file(str(path)), strict=True)
     except RuntimeError as exc:
         raise ValueError(f"weights: {str(path)!r} does not fit the network: {str(exc).splitlines()[0]}") from None
+    model.inference = _metadata(path).get("inference", {})
     return model.eval(), weights_id(path)
+
+
+def _metadata(path: Path) -> dict[str, Any]:
+    """The safetensors metadata of a weights file, its JSON values decoded (``config``, ``inference``)."""
+    import json
+
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    out: dict[str, Any] = dict(meta)
+    if "inference" in meta:
+        try:
+            out["inference"] = json.loads(meta["inference"])
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"weights: {str(path)!r} has malformed 'inference' metadata ({exc})") from None
+    return out

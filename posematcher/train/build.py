@@ -93,8 +93,9 @@ def build_datasets(cfg: TrainConfig) -> tuple[Any, Any, ModelPoints | None]:
 
 
 def build_loss(cfg: TrainConfig) -> PoseMatcherLoss:
-    """The run's loss: :class:`PoseMatcherLoss` with ``alpha = cfg.refine_weight`` (other weights: LoFTR's)."""
-    return PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight))
+    """The run's loss: :class:`PoseMatcherLoss` with ``alpha = cfg.refine_weight`` and ``cfg.prune_weight``
+    (other weights: LoFTR's)."""
+    return PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight, prune_weight=cfg.prune_weight))
 
 
 def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: float | None = None,

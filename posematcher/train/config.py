@@ -83,6 +83,8 @@ class TrainConfig:
             (:func:`posematcher.ops.cpu.resolve_precision`; a resumed run may switch).
         init_weights: start from these weights (a safetensors file of the same network; "" = random
             initialisation); a resumed run takes its checkpoint's.
+        prune_weight: weight of the focal loss on each pruned layer's confidences, the pruning score
+            (:class:`posematcher.train.losses.LossConfig`; paper: none, 0).
         inplane_rot_deg: the query camera is rolled about its optical axis by U(-this, this) degrees
             (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's sampling, no roll).
         channels_last: model and images in channels-last memory format (CPU convolutions).
@@ -126,6 +128,7 @@ class TrainConfig:
     precision: str = "fp32"
     init_weights: str = ""
     inplane_rot_deg: float = 0.0
+    prune_weight: float = 0.0
     channels_last: bool = False
     num_workers: int = 0
     threads: int = 0
@@ -169,6 +172,7 @@ class TrainConfig:
         _float("val_fraction", self.val_fraction, 0.0, 0.9)
         _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
         _float("inplane_rot_deg", self.inplane_rot_deg, 0.0, 180.0)
+        _float("prune_weight", self.prune_weight, 0.0)
         if (not isinstance(self.betas, tuple) or len(self.betas) != 2
                 or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in self.betas)):
             raise ValueError(f"betas: expected a tuple of two floats in [0, 1), got {self.betas!r}")

@@ -6,6 +6,9 @@
 * ``Lf``: LoFTR's l2-with-std fine loss on the 2D fine matcher's expectations (if it ran) plus the same loss on
   the 3D refiner's expectations (if it ran): target = ``(gt_kpts[o] - window centre) / radius_px``, used where the
   point is visible (``gt_visible``, when given) and the target lies in the window (``|.|_inf < 1``).
+* ``Lp`` (``prune_weight > 0``; not in the paper): the same focal loss on the dense confidences of each pruned
+  layer (``layer_conf``), whose column sums rank the pruning: it supervises the score that decides which points
+  survive, averaged over the pruned layers.
 * ``Lz = |dz - dz_gt|``, ``L2d = ||dT - dT_gt||_1`` (batch means), the targets from
   :func:`posematcher.model.refinement_targets` of ``(R_init, t_init)`` to ``(R, t)``.
 
@@ -36,6 +39,7 @@ class LossConfig:
         pos_weight, neg_weight: weights of the positive / negative focal terms (LoFTR: 1, 1).
         coarse_weight, fine_weight: weights of Lc and Lf (paper: 1, 1).
         refine_weight: alpha of ``alpha (Lz + L2d)`` (paper: 100).
+        prune_weight: weight of ``Lp``, the focal loss on each pruned layer's confidences (paper: none, 0).
         fine_correct_thr: fine targets with ``|target|_inf >= thr`` (outside the window) are ignored (LoFTR: 1).
     """
     focal_alpha: float = 0.25
@@ -46,6 +50,7 @@ class LossConfig:
     fine_weight: float = 1.0
     refine_weight: float = 100.0
     fine_correct_thr: float = 1.0
+    prune_weight: float = 0.0
 
 
 def _get(data: Mapping, key: str, what: str) -> torch.Tensor:
@@ -116,7 +121,7 @@ def refinement_l1_losses(dT: torch.Tensor, dz: torch.Tensor, dT_gt: torch.Tensor
 class PoseMatcherLoss(nn.Module):
     """The total loss from the model's output ``pred`` and the batch ``data`` (ground-truth keys).
 
-    Returns a dict of scalars: ``loss`` (to backpropagate), ``loss_c``, ``loss_f`` (= ``loss_f2d`` +
+    Returns a dict of scalars: ``loss`` (to backpropagate), ``loss_c``, ``loss_p``, ``loss_f`` (= ``loss_f2d`` +
     ``loss_f3d``), ``loss_z``, ``loss_2d``, all detached except ``loss``.  Parts whose outputs are missing from
     ``pred`` (dense confidences, fine matcher, refiner) are 0.
 
@@ -145,6 +150,17 @@ class PoseMatcherLoss(nn.Module):
             target = coarse_targets(gt_match.to(dev), pred["kept_idx"], pred["kept_mask"], M)
             valid = pred["kept_mask"][:, None, :].expand_as(P)
             loss_c = focal_loss(P, target, valid, cfg.focal_alpha, cfg.focal_gamma, cfg.pos_weight, cfg.neg_weight)
+        loss_p = zero
+        if cfg.prune_weight > 0 and pred.get("layer_conf"):
+            gt_match = _get(data, "gt_match", "int64 [B, Nc]").to(dev)
+            terms = []
+            for lc in pred["layer_conf"]:
+                Pl = lc["conf_matrix"]
+                tl = coarse_targets(gt_match, lc["kept_idx"], lc["kept_mask"], M)
+                vl = lc["kept_mask"][:, None, :].expand_as(Pl)
+                terms.append(focal_loss(Pl, tl, vl, cfg.focal_alpha, cfg.focal_gamma, cfg.pos_weight,
+                                        cfg.neg_weight))
+            loss_p = torch.stack(terms).mean()
         loss_f2d = loss_f3d = zero
         if "fine_expec" in pred or "ref_expec" in pred:
             gt_kpts = _get(data, "gt_kpts", "float [B, M, 2]")
@@ -170,6 +186,7 @@ class PoseMatcherLoss(nn.Module):
             dT_gt, dz_gt = refinement_targets(*[a.float() for a in args], image_size=pred["image_size"])
             loss_z, loss_2d = refinement_l1_losses(pred["dT"], pred["dz"], dT_gt, dz_gt)
         loss_f = loss_f2d + loss_f3d
-        loss = cfg.coarse_weight * loss_c + cfg.fine_weight * loss_f + cfg.refine_weight * (loss_z + loss_2d)
-        return {"loss": loss, "loss_c": loss_c.detach(), "loss_f": loss_f.detach(), "loss_f2d": loss_f2d.detach(),
+        loss = cfg.coarse_weight * loss_c + cfg.fine_weight * loss_f + cfg.refine_weight * (loss_z + loss_2d) \
+            + cfg.prune_weight * loss_p
+        return {"loss": loss, "loss_c": loss_c.detach(), "loss_p": loss_p.detach(), "loss_f": loss_f.detach(), "loss_f2d": loss_f2d.detach(),
                 "loss_f3d": loss_f3d.detach(), "loss_z": loss_z.detach(), "loss_2d": loss_2d.detach()}

@@ -171,6 +171,57 @@ class TestGroundTruth:
             mask = a["template_mask"].reshape(-1).numpy()
             assert np.abs(uvq[mask] - a["gt_kpts"].numpy()[mask]).max() < 0.05
 
+    def test_inplane_roll_keeps_correspondences(self, small_cache):
+        """A rolled query: the crop is the unrolled one turned about its centre, and R, t, K of the batch are
+        the rolled camera's (the template points project onto gt_kpts through them; matches stay within a cell)."""
+        rolled = ThreeViewDataset(small_cache, CFG.__class__(**{**CFG.__dict__, "inplane_rot_deg": 180.0}), seed=4)
+        plain = ThreeViewDataset(small_cache, CFG, seed=4)
+        cells = coarse_cell_centres(*CFG.query_size)
+        angles, n_matched = [], 0
+        for i in (3, 50, 111):
+            a, b = rolled[i], plain[i]
+            for k in ("template_images", "template_kpts", "template_pts3d", "template_mask"):
+                assert torch.equal(a[k], b[k]), k
+            # the roll: R_a = Rz R_b about the optical axis, the same t norm
+            Rz = a["R"].double() @ b["R"].double().T
+            assert torch.allclose(Rz[2], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-4)
+            angles.append(np.degrees(np.arctan2(float(Rz[1, 0]), float(Rz[0, 0]))))
+            assert torch.allclose(a["t"].norm(), b["t"].norm(), rtol=1e-5)
+            P = a["template_pts3d"].reshape(-1, 3).double().numpy()
+            mask = a["template_mask"].reshape(-1).numpy()
+            uv, _ = project(P, a["R"].double().numpy(), a["t"].double().numpy(), a["K"].double().numpy())
+            assert np.abs(uv[mask] - a["gt_kpts"].numpy()[mask]).max() < 0.05
+            m = a["gt_match"].numpy()
+            ok = m >= 0
+            n_matched += ok.sum()
+            assert np.abs(a["gt_kpts"].numpy()[m[ok]] - cells[ok]).max() < 8.0
+        assert n_matched > 20 and max(abs(x) for x in angles) > 5.0
+
+    def test_inplane_roll_range_is_checked(self):
+        with pytest.raises(ValueError, match="inplane_rot_deg"):
+            CFG.__class__(inplane_rot_deg=200.0)
+
+
+class TestInplaneRotation:
+    def test_rolled_camera_sees_the_rotated_image(self):
+        from posematcher.data.geometry import apply_affine, compose_affine, inplane_rotation
+
+        rng = np.random.default_rng(0)
+        K = np.array([[410.0, 0, 70.2], [0, 410.0, 58.9], [0, 0, 1]])
+        R, t = random_rotation(rng), np.array([12.0, -8.0, 500.0])
+        X = rng.normal(size=(20, 3)) * 40
+        uv, _ = project(X, R, t, K)
+        for deg in (0.0, 33.0, 90.0, -150.0):
+            A, Rz, Kr = inplane_rotation(K, deg, (63.5, 63.5))
+            assert np.allclose(Kr @ Rz, np.vstack([A, [0, 0, 1]]) @ K, atol=1e-9)
+            uv_r, _ = project(X, Rz @ R, Rz @ t, Kr)
+            assert np.allclose(apply_affine(A, uv), uv_r, atol=1e-9)
+            assert np.allclose(apply_affine(A, [[63.5, 63.5]]), [[63.5, 63.5]])        # turns about the centre
+        A1 = np.array([[2.0, 0, 3], [0, 2.0, -1]])
+        A2, _, _ = inplane_rotation(K, 40.0, (10.0, 5.0))
+        p = rng.normal(size=(5, 2))
+        assert np.allclose(apply_affine(compose_affine(A2, A1), p), apply_affine(A2, apply_affine(A1, p)))
+
 
 class TestDataset:
     def test_batch_keys_shapes_dtypes(self, small_cache):

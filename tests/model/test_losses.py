@@ -84,6 +84,35 @@ class TestPoseMatcherLoss:
         custom = PoseMatcherLoss(LossConfig(refine_weight=0.0, fine_weight=0.0))(out, batch)
         torch.testing.assert_close(custom["loss"].detach(), losses["loss_c"])
 
+    def test_pruning_score_loss(self):
+        """prune_weight: the focal loss on each pruned layer's dense confidences (whose column sums are the
+        pruning score), with gradient into the layers before the pruning."""
+        torch.manual_seed(0)
+        model = build_model(tiny_model_config())
+        batch = model_batch(B=2)
+        out = model(batch)
+        n_pruned = len(model.layers) - 1
+        assert len(out["layer_conf"]) == n_pruned and n_pruned >= 1
+        lc = out["layer_conf"][0]
+        M = batch["template_pts3d"].shape[1] * batch["template_pts3d"].shape[2]
+        want = focal_loss(lc["conf_matrix"], coarse_targets(batch["gt_match"], lc["kept_idx"], lc["kept_mask"], M),
+                          lc["kept_mask"][:, None, :].expand_as(lc["conf_matrix"]))
+        off = PoseMatcherLoss()(out, batch)
+        on = PoseMatcherLoss(LossConfig(prune_weight=2.0))(out, batch)
+        assert off["loss_p"] == 0 and on["loss_p"] > 0
+        if n_pruned == 1:
+            torch.testing.assert_close(on["loss_p"], want.detach())
+        torch.testing.assert_close(on["loss"].detach(), off["loss"].detach() + 2.0 * on["loss_p"])
+        # the pruned layer's score gets a gradient from Lp alone
+        model.zero_grad()
+        PoseMatcherLoss(LossConfig(prune_weight=1.0, coarse_weight=0.0, fine_weight=0.0, refine_weight=0.0))(
+            out, batch)["loss"].backward()
+        g = [p.grad for p in model.layers[0].parameters() if p.grad is not None]
+        assert g and any(float(x.abs().sum()) > 0 for x in g)
+        # the score that ranks the pruning is the column sums of that matrix
+        torch.testing.assert_close(out["prune_idx"][0].shape[1],
+                                   int(round(model.config.transformer.prune_keep[0] * lc["kept_idx"].shape[1])))
+
     def test_missing_gt(self):
         torch.manual_seed(0)
         model = build_model(tiny_model_config())

@@ -11,8 +11,7 @@ import trimesh
 
 from posematcher import cli
 from posematcher.data import objects as O
-from posematcher.demo import (DEFAULT_OBJECT, DEMO_MATCH_THRESHOLD, DEMO_REFINE, DEMO_REQUIREMENTS,
-                              DEMO_RETRIEVAL_VIEWS, demo_object, run_demo)
+from posematcher.demo import DEFAULT_OBJECT, DEMO_REQUIREMENTS, demo_object, run_demo
 from posematcher.pose import weights as W
 from tests.data.test_objects import write_textured_quad
 
@@ -20,19 +19,27 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 class TestDemo:
-    def test_small_demo_loads_the_shipped_weights_without_a_flag(self, gl, tiny_weights, tmp_path, monkeypatch):
-        monkeypatch.setattr(W, "DEFAULT_WEIGHTS", tiny_weights)       # as if posematcher/weights/ held the file
+    def test_small_demo_loads_the_shipped_weights_without_a_flag(self, gl, tmp_path, monkeypatch):
+        from tests.eval.conftest import tiny_pose_model
+
+        # as if posematcher/weights/ held the file, with inference settings recorded in it
+        m = tiny_pose_model()
+        m.inference = {"retrieval_views": 2, "refine": "none", "rotations": [0.0, 180.0], "template_points": 128,
+                       "crop_size": 64, "template_crop": 64}
+        weights = tmp_path / "shipped.safetensors"
+        m.save_weights(weights)
+        monkeypatch.setattr(W, "DEFAULT_WEIGHTS", weights)
         monkeypatch.chdir(tmp_path)
         lines: list[str] = []
-        r = run_demo("demo", object_name="box", refs=8, queries=3, points=128, size=(160, 120),
-                     progress=False, log=lines.append)
+        r = run_demo("demo", object_name="box", refs=8, queries=3, size=(160, 120), progress=False,
+                     log=lines.append)
         text = "\n".join(lines)
-        assert r["weights"] == str(tiny_weights) and f"(weights: {tiny_weights};" in text
-        assert f"second pass on the {DEMO_RETRIEVAL_VIEWS} best views" in text
+        assert r["weights"] == str(weights) and f"(weights: {weights};" in text
+        assert "inference settings: those recorded with the weights)" in text
         run = json.loads((tmp_path / "demo" / "eval" / "run.json").read_text())
-        assert run["config"]["retrieval_views"] == DEMO_RETRIEVAL_VIEWS
-        assert run["network"]["coarse"]["threshold"] == DEMO_MATCH_THRESHOLD
-        assert run["config"]["refine"] == DEMO_REFINE and f"refinement {DEMO_REFINE}" in text
+        cfg = run["config"]
+        assert (cfg["retrieval_views"], cfg["refine"], cfg["rotations"]) == (2, "none", [0.0, 180.0])
+        assert (cfg["template_points"], cfg["crop_size"], cfg["template_crop"]) == (128, 64, 64)
         assert "note:" not in text and "random" not in text
         assert "of procedural/textured_box (" in text and "procedural texture" in text
         assert r["object"] == "procedural/textured_box"

@@ -67,6 +67,42 @@ class TestInjectedMatches:
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # matches are reported in image pixels
         assert set(res.timings) >= {"crop", "model", "pnp", "refine", "total"}
 
+    def test_rotation_hypotheses_pick_the_roll_and_roll_the_pose_back(self, model, template):
+        """Four roll hypotheses; the stand-in network matches only in the crop turned by 90 degrees (where a
+        marker lands in its top-left corner): that hypothesis wins, and its pose comes back in the query camera."""
+        import cv2
+
+        from posematcher.data.geometry import apply_affine, compose_affine, inplane_rotation
+
+        X, R, t = _object_and_pose(3)
+        uv = (X @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        x0, y0 = uv.min(0)
+        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
+        est = PoseEstimator(template, model=model, crop_size=64, refine="none", rotations=(0.0, 90.0, 180.0, 270.0))
+        image = np.zeros((240, 320, 3), np.uint8)
+        _, Kc, A = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+        Ar, Rz, Kr = inplane_rotation(Kc, 90.0, (31.5, 31.5))
+        Arot = compose_affine(Ar, A)
+        corner = apply_affine(cv2.invertAffineTransform(Arot), [[8.0, 8.0]])[0]
+        cv2.circle(image, (int(round(corner[0])), int(round(corner[1]))), 12, (255, 255, 255), -1)
+        kr = (X @ (Rz @ R).T + Rz @ t) @ Kr.T
+        kr = kr[:, :2] / kr[:, 2:]
+
+        class Marked(_Planted):
+            def forward(self, data):
+                out = super().forward(data)
+                if float(data["image"][0, :, 4:12, 4:12].mean()) > 0.5:
+                    return out
+                return {k: v[:0] for k, v in out.items()}
+
+        est.model = Marked(kr, X)
+        res = est.estimate(image, K, bbox)
+        assert res.ok and res.rotation_deg == 90.0 and res.timings["hypotheses"] == 4
+        assert rotation_angle_deg(res.R, R) < 0.05 and np.abs(res.t - t).max() < 1.0
+        assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # image pixels of the query, not the turned crop
+        assert res.matches["inliers"].all() and res.n_matches == 50
+
     def test_pose_from_matches(self, model, template):
         X, R, t = _object_and_pose(1)
         uv = (X @ R.T + t) @ K.T
@@ -299,7 +335,8 @@ class TestInputs:
 
     @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
                                     {"precision": "fp16"}, {"retrieval_views": -1}, {"retrieval_views": True},
-                                    {"retrieval_views": 1.5}])
+                                    {"retrieval_views": 1.5}, {"rotations": ()}, {"rotations": (0.0, float("nan"))},
+                                    {"rotations": 90.0}, {"rotations": ("a",)}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
