@@ -324,6 +324,9 @@ def _estimator_flags(p) -> None:
     p.add_argument("--rotations", type=_angles, default=None, metavar="DEG,DEG,...",
                    help="in-plane rotation hypotheses of the query crop in degrees, the one with the most PnP "
                         "inliers wins (0 = one pass; default: the weights' setting)")
+    p.add_argument("--rotation-candidates", type=int, default=None, metavar="N",
+                   help="with view retrieval: only the N rotation hypotheses whose first pass scores best go on to "
+                        "the second pass and PnP (0 = all; default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
@@ -344,7 +347,7 @@ def _angles(text: str) -> tuple[float, ...]:
 
 def _estimator_kw(args) -> dict:
     """The estimator settings given on the command line (the others come with the weights)."""
-    kw = {k: getattr(args, k) for k in ("retrieval_views", "rotations", "refine", "crop_size")
+    kw = {k: getattr(args, k) for k in ("retrieval_views", "rotations", "rotation_candidates", "refine", "crop_size")
           if getattr(args, k) is not None}
     kw["precision"] = args.precision
     return kw
@@ -455,6 +458,7 @@ def _run_evaluate(args) -> int:
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
                      match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
                      precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
+                     rotation_candidates=args.rotation_candidates,
                      refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)

@@ -59,6 +59,7 @@ class EvalConfig:
     precision: str = "fp32"                 # the estimator's network precision: "fp32" | "bf16" (EstimatorConfig)
     refine: str | None = None               # "3d" | "2d" | "none"
     rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
+    rotation_candidates: int | None = None       # hypotheses past the first pass (EstimatorConfig; 0 = all)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None
@@ -77,7 +78,8 @@ class EvalConfig:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
         from ..pose.estimator import EstimatorConfig
 
-        given = {k: getattr(self, k) for k in ("retrieval_views", "rotations", "crop_size", "refine")
+        given = {k: getattr(self, k) for k in ("retrieval_views", "rotations", "crop_size", "refine",
+                                               "rotation_candidates")
                  if getattr(self, k) is not None}
         EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
@@ -97,8 +99,8 @@ class EvalConfig:
         from ..pose.weights import inference_settings
 
         rec = inference_settings(model)
-        ch = {k: rec[k] for k in ("template_points", "template_crop", "retrieval_views", "refine", "crop_size")
-              if getattr(self, k) is None}
+        ch = {k: rec[k] for k in ("template_points", "template_crop", "retrieval_views", "refine", "crop_size",
+                                  "rotation_candidates") if getattr(self, k) is None}
         if self.rotations is None:
             ch["rotations"] = tuple(float(a) for a in rec["rotations"])
         return dataclasses.replace(self, **ch)
@@ -325,7 +327,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
                         "retrieval_views": cfg.retrieval_views, "precision": cfg.precision,
-                        "rotations": cfg.rotations}
+                        "rotations": cfg.rotations, "rotation_candidates": cfg.rotation_candidates}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

@@ -115,6 +115,9 @@ class EstimatorConfig:
             most PnP inliers gives the pose (see the module docstring).  Reference views rendered or captured
             at one roll meet queries at any roll: ``(0, 90, 180, 270)`` leaves at most 45 degrees to the
             network (trained with ``inplane_rot_deg``).  Costs one pass each.
+        rotation_candidates: with view retrieval and several rotations: ``n > 0`` runs the second pass, PnP and
+            refinement only for the ``n`` hypotheses whose first pass scores best (the summed score of their
+            ``retrieval_views`` best views); 0 (default) runs them for every hypothesis.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -127,6 +130,7 @@ class EstimatorConfig:
     precision: str = "fp32"
     retrieval_views: int = 0
     rotations: tuple[float, ...] = (0.0,)
+    rotation_candidates: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -156,6 +160,10 @@ class EstimatorConfig:
             raise ValueError(f"rotations: expected a non-empty tuple of finite angles in degrees, e.g. "
                              f"(0.0, 90.0, 180.0, 270.0), got {rot!r}")
         object.__setattr__(self, "rotations", tuple(float(a) for a in rot))
+        if isinstance(self.rotation_candidates, bool) or not isinstance(self.rotation_candidates, int) \
+                or self.rotation_candidates < 0:
+            raise ValueError(f"rotation_candidates: expected an int >= 0 (0 = every hypothesis), got "
+                             f"{self.rotation_candidates!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -291,20 +299,38 @@ class PoseEstimator:
         S = cfg.crop_size
         crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
         tm["crop"] = (time.perf_counter() - t0) * 1e3
-        best = None
+        hyps = []                                   # (degrees, crop, K_crop, affine, roll) per hypothesis
         for deg in cfg.rotations:
             if float(deg) % 360.0 == 0.0:
-                res = self._estimate_crop(crop, Kc, A)
-            else:
-                t0 = time.perf_counter()
-                Ar, Rz, Kr = inplane_rotation(Kc, float(deg), ((S - 1) / 2.0, (S - 1) / 2.0))
-                Arot = compose_affine(Ar, A)
-                import cv2
+                hyps.append((0.0, crop, Kc, A, None))
+                continue
+            t0 = time.perf_counter()
+            Ar, Rz, Kr = inplane_rotation(Kc, float(deg), ((S - 1) / 2.0, (S - 1) / 2.0))
+            Arot = compose_affine(Ar, A)
+            import cv2
 
-                crop_r = cv2.warpAffine(rgb, Arot, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-                t_rot = (time.perf_counter() - t0) * 1e3
-                res = _roll_back(self._estimate_crop(crop_r, Kr, Arot), Rz, float(deg))
-                res.timings["crop"] = res.timings.get("crop", 0.0) + t_rot
+            crop_r = cv2.warpAffine(rgb, Arot, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            hyps.append((float(deg), crop_r, Kr, Arot, Rz))
+            tm["crop"] += (time.perf_counter() - t0) * 1e3
+        first: list = [None] * len(hyps)
+        retrieval = 0 < cfg.retrieval_views < self.template.num_views
+        n_cand = len(hyps) if cfg.rotation_candidates == 0 else min(cfg.rotation_candidates, len(hyps))
+        if retrieval and n_cand < len(hyps):
+            # the first (whole-template) pass of every hypothesis; the second pass, PnP and refinement only for
+            # the n_cand with the best retrieval score (summed score of the k best views)
+            t0 = time.perf_counter()
+            score = []
+            for j, h in enumerate(hyps):
+                first[j] = self._first_pass(h[1])
+                score.append(float(torch.topk(self.view_scores(first[j]), cfg.retrieval_views).values.sum()))
+            keep = sorted(np.argsort(-np.asarray(score), kind="stable")[:n_cand].tolist())
+            hyps, first = [hyps[j] for j in keep], [first[j] for j in keep]
+            tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
+        best = None
+        for (deg, c, Kh, Ah, Rz), p1 in zip(hyps, first):
+            res = self._estimate_crop(c, Kh, Ah, p1)
+            if Rz is not None:
+                res = _roll_back(res, Rz, deg)
             for k, v in res.timings.items():
                 tm[k] = tm.get(k, 0.0) + v
             if best is None or _rank(res) > _rank(best):
@@ -315,19 +341,27 @@ class PoseEstimator:
         best.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return best
 
-    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray) -> PoseResult:
+    def _first_pass(self, crop: np.ndarray) -> dict:
+        """The network on ``crop`` against the whole template."""
+        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+        with torch.inference_mode(), self._autocast():
+            return self.model({"image": x, **self._obj, **self._object_cache()})
+
+    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None
+                       ) -> PoseResult:
         """Network, PnP and refinement on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop
-        affine ``A``); the pose is that of the camera ``K_crop`` describes."""
+        affine ``A``; ``pred1``: its first pass when already run); the pose is that of the camera ``K_crop``
+        describes."""
         cfg = self.config
         tm: dict[str, float] = {}
         x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
         t0 = time.perf_counter()
-        with torch.inference_mode(), self._autocast():
-            pred = self.model({"image": x, **self._obj, **self._object_cache()})
-            sel = None
-            if 0 < cfg.retrieval_views < self.template.num_views:
-                tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
-                sel = self.retrieve_points(pred, cfg.retrieval_views)
+        pred = self._first_pass(crop) if pred1 is None else pred1
+        sel = None
+        if 0 < cfg.retrieval_views < self.template.num_views:
+            tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
+            sel = self.retrieve_points(pred, cfg.retrieval_views)
+            with torch.inference_mode(), self._autocast():
                 pred = self.model({"image": x, **{k: v[:, sel] for k, v in self._obj.items()}})
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)

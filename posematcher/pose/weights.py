@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "INFERENCE_DEFAULTS", "resolve_weights",
-           "weights_id", "load_model", "apply_overrides", "config_of_weights", "inference_settings"]
+           "weights_id", "load_model", "apply_overrides", "config_of_weights", "inference_settings",
+           "record_inference_settings"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_small.safetensors"
 NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is missing): using a seeded random "
@@ -52,6 +53,7 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "refine": "3d",              # EstimatorConfig.refine
     "retrieval_views": 0,        # EstimatorConfig.retrieval_views
     "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
+    "rotation_candidates": 0,    # EstimatorConfig.rotation_candidates
     "template_crop": 256,        # reference crop side (build_template's crop_size)
     "template_crop_pad": 1.2,    # build_template's crop_pad
     "template_points": 16384,    # build_template's max_points
@@ -213,3 +215,36 @@ def _metadata(path: Path) -> dict[str, Any]:
         except json.JSONDecodeError as exc:
             raise ValueError(f"weights: {str(path)!r} has malformed 'inference' metadata ({exc})") from None
     return out
+
+
+def record_inference_settings(src: str | Path, dst: str | Path, settings: Mapping[str, Any],
+                              match_threshold: float | None = None) -> Path:
+    """Writes a copy of the weights file ``src`` to ``dst`` with ``settings`` (keys of
+    :data:`INFERENCE_DEFAULTS`, merged over the ones ``src`` records) as its inference settings and, when given,
+    ``match_threshold`` as the network config's coarse threshold (an inference field).  The tensors are
+    unchanged; the weights id (the file's hash) changes, so templates must be rebuilt."""
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    path = resolve_weights(src)
+    if path is None:
+        raise ValueError(f"src: expected a weights file, got {src!r}")
+    bad = set(settings) - set(INFERENCE_DEFAULTS)
+    if bad:
+        raise ValueError(f"settings: unknown keys {sorted(bad)} (expected some of {sorted(INFERENCE_DEFAULTS)})")
+    meta = _metadata(path)
+    cfg = config_of_weights(path)
+    if match_threshold is not None:
+        if not 0 <= float(match_threshold) < 1:
+            raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {match_threshold!r}")
+        cfg = apply_overrides(cfg, {"coarse": {"threshold": float(match_threshold)}})
+    inf = {**meta.get("inference", {}), **{k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()}}
+    out = {k: v for k, v in meta.items() if k not in ("config", "inference")}
+    out.update(config=cfg.to_json(indent=None), inference=json.dumps(inf, sort_keys=True))
+    tensors = load_file(str(path))
+    dst = Path(dst)
+    tmp = dst.with_name(dst.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=out)
+    tmp.replace(dst)
+    return dst

@@ -103,6 +103,31 @@ class TestInjectedMatches:
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # image pixels of the query, not the turned crop
         assert res.matches["inliers"].all() and res.n_matches == 50
 
+    def test_rotation_candidates_take_the_best_first_passes(self, model, template, monkeypatch):
+        """With view retrieval, only the hypotheses whose first pass scores best get the second pass and PnP."""
+        est = PoseEstimator(template, model=model, crop_size=64, refine="none", retrieval_views=2,
+                            rotations=(0.0, 90.0, 180.0, 270.0), rotation_candidates=2)
+        scores = iter([1.0, 5.0, 3.0, 2.0])                               # hypotheses 90 and 180 are the best
+        monkeypatch.setattr(est, "view_scores", lambda pred: torch.tensor([next(scores), 0.0, 0.0, 0.0]))
+        monkeypatch.setattr(est, "retrieve_points", lambda pred, k: torch.arange(template.num_points))
+        seen = []
+        real = est._estimate_crop
+
+        def spy(crop, Kc, A, pred1=None):
+            assert pred1 is not None                                     # the first pass is not run twice
+            seen.append(crop.copy())
+            return real(crop, Kc, A, pred1)
+
+        monkeypatch.setattr(est, "_estimate_crop", spy)
+        img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        res = est.estimate(img, K)
+        assert len(seen) == 2 and res.timings["hypotheses"] == 4
+        assert res.rotation_deg in (90.0, 180.0) and "retrieval_pass1" in res.timings
+        # the two crops are the 90 and 180 degree turns of the plain one
+        plain = zoom_crop(img, K, None, 64, est.config.crop_pad)[0].astype(int)
+        assert np.abs(seen[0].astype(int) - np.rot90(plain, k=-1)).mean() < 3
+        assert np.abs(seen[1].astype(int) - np.rot90(plain, k=2)).mean() < 3
+
     def test_pose_from_matches(self, model, template):
         X, R, t = _object_and_pose(1)
         uv = (X @ R.T + t) @ K.T
