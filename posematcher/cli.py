@@ -331,8 +331,9 @@ def _estimator_flags(p) -> None:
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
     p.add_argument("--crop-size", type=int, default=None, help="query crop size (default: the weights' setting)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="network precision of the estimator (bf16: CPU autocast; default fp32)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
+                   help="network precision of the estimator (bf16: CPU autocast; auto: bf16 only where the CPU has "
+                        "native bf16; default fp32)")
 
 
 def _angles(text: str) -> tuple[float, ...]:

@@ -47,7 +47,7 @@ from .views import check_rgb
 __all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "check_bbox", "zoom_crop"]
 
 REFINE_MODES = ("3d", "2d", "none")
-PRECISIONS = ("fp32", "bf16")
+from ..ops.cpu import PRECISIONS, resolve_precision
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,7 +99,8 @@ class EstimatorConfig:
             IO-Layer's object side: :meth:`PoseMatcher.encode_object`) once and reuse it for every query
             (same results; ~7 * Cc floats a template point, 42 MiB for 16384 points of cpu_small); False
             recomputes it per query.
-        precision: ``"fp32"`` (default) or ``"bf16"``: the network (forward, object cache, 3D refinement) under
+        precision: ``"fp32"`` (default), ``"bf16"`` or ``"auto"`` (bf16 only where the CPU has native bf16,
+            AMX / AVX512-BF16: elsewhere bf16 is emulated and slower than fp32): the network (forward, object cache, 3D refinement) under
             CPU autocast bfloat16, i.e. its convolutions and linear layers in bf16 (fast on CPUs with AMX /
             AVX512-BF16), while the attention, dual-softmax matching, pruning and the refinement geometry stay
             float32 (as in autocast training).  Results differ from fp32 (bf16 features: in bench/bm_pipeline.py's
@@ -386,7 +387,7 @@ class PoseEstimator:
         return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
 
     def _autocast(self):
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=resolve_precision(self.config.precision) == "bf16")
 
     def _object_cache(self) -> dict:
         """``{"obj_cache": ...}`` for the model's forward (built on first use, rebuilt when the model or its

@@ -1,0 +1,125 @@
+#!/usr/bin/env python
+"""The results tables of README.md and docs/*.md, generated from the committed result files.
+
+Each published run is a folder ``docs/results/NAME/`` with the ``summary.json`` that ``posematcher evaluate`` wrote
+(and ``run.json``: its settings, weights id, dataset name and CPU; ``scripts/results_tables.py publish`` writes
+both from an evaluate output folder).  ``docs/results/tables.json`` names each table: its runs (columns) and the
+rate shown.  In a Markdown file a table stands between ``<!-- results:TABLE -->`` and ``<!-- /results -->``.
+
+    python scripts/results_tables.py publish EVAL_DIR NAME      # copy a run's results into docs/results/NAME
+    python scripts/results_tables.py write                      # regenerate every marked table in place
+    python scripts/results_tables.py check                      # exit 1 if a table differs from its files
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "docs" / "results"
+DOCS = [ROOT / "README.md", ROOT / "docs" / "training.md"]
+_BLOCK = re.compile(r"(<!-- results:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /results -->)", re.S)
+
+
+def load(name: str) -> dict:
+    return json.loads((RESULTS / name / "summary.json").read_text())
+
+
+def _names(run: str) -> dict[str, str]:
+    p = RESULTS / run / "run.json"
+    return json.loads(p.read_text()).get("object_names", {}) if p.is_file() else {}
+
+
+def table(spec: dict) -> str:
+    """Markdown: one row per object (id, name) and the mean, one column per run, ``spec["rate"]`` in %."""
+    rate = spec.get("rate", "add_s_01d")
+    runs = [(title, load(name), name) for title, name in spec["columns"]]
+    names: dict[str, str] = {}
+    for _, _, n in runs:
+        names.update(_names(n))
+    ids = sorted({k for _, s, _ in runs for k in s["objects"]}, key=int)
+    head = "| obj_id | object | " + " | ".join(t for t, _, _ in runs) + " |"
+    sep = "|---:|---|" + "---:|" * len(runs)
+    rows = [head, sep]
+    for k in ids:
+        cells = [f"{100 * s['objects'][k][rate]:.1f}" if k in s["objects"] else "" for _, s, _ in runs]
+        rows.append(f"| {k} | {names.get(k, '')} | " + " | ".join(cells) + " |")
+    rows.append("| **mean** | | " + " | ".join(f"**{100 * s['mean'][rate]:.1f}**" for _, s, _ in runs) + " |")
+    q = " / ".join(str(s["n_queries"]) for _, s, _ in runs)
+    t = " / ".join(f"{s['seconds_per_query']:.2f}" for _, s, _ in runs)
+    rows.append("")
+    rows.append(f"Queries: {q}; seconds per query: {t} (result files: "
+                + ", ".join(f"`docs/results/{n}/`" for _, _, n in runs) + ").")
+    return "\n".join(rows) + "\n"
+
+
+def render(text: str, specs: dict) -> str:
+    def sub(m):
+        name = m.group("name")
+        if name not in specs:
+            raise SystemExit(f"results:{name}: no such table in docs/results/tables.json")
+        return m.group(1) + table(specs[name]) + m.group(4)
+    return _BLOCK.sub(sub, text)
+
+
+def specs() -> dict:
+    return json.loads((RESULTS / "tables.json").read_text())
+
+
+def publish(eval_dir: str, name: str) -> Path:
+    src = Path(eval_dir)
+    dst = RESULTS / name
+    dst.mkdir(parents=True, exist_ok=True)
+    summary = json.loads((src / "summary.json").read_text())
+    run = json.loads((src / "run.json").read_text())
+    objs = {}
+    oj = Path(run["dataset"]) / "models" / "objects.json"
+    if oj.is_file():
+        objs = {k: (v.get("name", "") if isinstance(v, dict) else str(v)) for k, v in json.loads(oj.read_text()).items()}
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in subprocess.run(
+            ["lscpu"], capture_output=True, text=True).stdout.splitlines() if line.startswith("Model name"))
+    except (OSError, StopIteration):
+        cpu = "unknown"
+    keep = {"config": run["config"], "dataset": Path(run["dataset"]).name, "boxes": run.get("boxes"),
+            "weights_id": run.get("weights_id"), "network": run.get("network"), "object_names": objs, "cpu": cpu,
+            "n_failures": run.get("n_failures"), "failure_reasons": run.get("failure_reasons")}
+    for k in ("templates_dir", "viz_dir"):
+        keep["config"].pop(k, None)
+    if isinstance(keep["config"].get("weights"), str) and "/" in keep["config"]["weights"]:
+        keep["config"]["weights"] = Path(keep["config"]["weights"]).name
+    (dst / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (dst / "run.json").write_text(json.dumps(keep, indent=1) + "\n")
+    return dst
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in ("publish", "write", "check"):
+        print(__doc__, file=sys.stderr)
+        return 2
+    if argv[0] == "publish":
+        print(publish(argv[1], argv[2]))
+        return 0
+    sp, bad = specs(), []
+    for doc in DOCS:
+        text = doc.read_text()
+        new = render(text, sp)
+        if new != text:
+            if argv[0] == "write":
+                doc.write_text(new)
+                print(f"wrote {doc.relative_to(ROOT)}")
+            else:
+                bad.append(str(doc.relative_to(ROOT)))
+    if bad:
+        print(f"results tables differ from docs/results/ in: {', '.join(bad)} (run scripts/results_tables.py write)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
