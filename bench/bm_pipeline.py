@@ -16,6 +16,11 @@ Quick: 4096 points (to keep the quick table short); full: 16384 points.  Per-sta
 refine, total) are printed by running this file directly (``--precision fp32,bf16`` adds the opt-in bf16 rows)::
 
     python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5] [--precision fp32]
+
+``--shipped BOP_DIR`` times the shipped weights instead, with the estimator's default settings (those recorded
+with the weights, rotation hypotheses included) on real rendered queries of one object of a benchmark::
+
+    python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10
 """
 from __future__ import annotations
 
@@ -103,6 +108,43 @@ def _stages(points: int, threads: int, repeats: int, precisions: list[str]) -> N
                   flush=True)
 
 
+def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None) -> None:
+    """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
+    hypotheses included) on the first ``queries`` test queries of object ``obj_id`` of a BOP benchmark (e.g. the
+    HOPE one-shot set); the template is built once (or loaded from ``templates``) outside the timing."""
+    import statistics
+
+    import torch
+
+    from posematcher.data.bop import BopDataset
+    from posematcher.pose import PoseEstimator, ReferenceViews, Template, build_template
+    from posematcher.pose.weights import load_model
+
+    torch.set_num_threads(threads)
+    model, wid = load_model(None)
+    tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
+    tpl = Template.load(tp) if tp is not None and tp.is_file() else None
+    if tpl is None or tpl.weights_id != wid:
+        tpl = build_template(ReferenceViews.from_bop(bop, obj_id, "train"), model=model, weights_id=wid)
+        if tp is not None:
+            tp.parent.mkdir(parents=True, exist_ok=True)
+            tpl.save(tp)
+    test = BopDataset(bop, split="test")
+    insts = [i for i in test.instances() if i.obj_id == obj_id][:queries]
+    for use in (True, False):
+        model.use_kernels = use
+        est = PoseEstimator(tpl, model=model, use_kernels=use)
+        data = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib)) for i in insts]
+        est.estimate(*data[0])                            # warm-up (also builds the template's object cache)
+        rows = [est.estimate(*q).timings for q in data]
+        keys = ("crop", "retrieval_pass1", "model", "pnp", "refine", "total")
+        med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in keys}
+        c = est.config
+        print(f"| {'kernel' if use else 'torch'} | shipped | {threads} | {tpl.num_points} | {c.crop_size} | "
+              f"{len(c.rotations)}/{c.rotation_candidates or len(c.rotations)} | {c.retrieval_views} | "
+              + " | ".join(f"{med[k]:.1f}" for k in keys) + " |", flush=True)
+
+
 if __name__ == "__main__":
     import argparse
 
@@ -111,7 +153,19 @@ if __name__ == "__main__":
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--precision", default="fp32", help="EstimatorConfig.precision values, e.g. fp32,bf16")
+    ap.add_argument("--shipped", metavar="BOP_DIR", default=None,
+                    help="time the shipped weights with the default settings on real queries of this benchmark "
+                         "(e.g. posematcher make-benchmark hope) instead of random weights")
+    ap.add_argument("--obj-id", type=int, default=1)
+    ap.add_argument("--queries", type=int, default=10)
+    ap.add_argument("--templates", default=None, help="template cache folder (--shipped)")
     a = ap.parse_args()
+    if a.shipped:
+        print("| path | weights | threads | points | crop | rotations/candidates | retrieval | crop ms | pass 1 | "
+              "model | pnp | refine | total |\n|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+        for t in (int(x) for x in a.threads.split(",")):
+            _shipped(a.shipped, a.obj_id, t, a.queries, a.templates)
+        raise SystemExit(0)
     print("| path | precision | threads | points | crop | model | pnp | refine | total |\n"
           "|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for t in (int(x) for x in a.threads.split(",")):
