@@ -39,7 +39,7 @@ define cmake_build
 endef
 
 build: venv
-	$(call cmake_build,build/release,-DPOSEMATCHER_INPLACE=ON)
+	$(call cmake_build,build/release,-DPOSEMATCHER_INPLACE=ON -DPOSEMATCHER_NATIVE=ON)
 
 test: build
 	POSEMATCHER_REQUIRE_CORE=1 $(PY) -m pytest $(PYTEST_ARGS)

@@ -1,8 +1,8 @@
 # Build options of posematcher._core.
-#   POSEMATCHER_NATIVE   -march=native (default ON: source builds tune for the build machine)
+#   POSEMATCHER_NATIVE   -march=native (default OFF: portable wheels; the in-place `make build` turns it ON)
 #   POSEMATCHER_SANITIZE AddressSanitizer + UndefinedBehaviorSanitizer build (see README, "Sanitizers")
 #   POSEMATCHER_INPLACE  write the module into the source tree's posematcher/ (development builds)
-option(POSEMATCHER_NATIVE "Compile with -march=native" ON)
+option(POSEMATCHER_NATIVE "Compile with -march=native" OFF)
 option(POSEMATCHER_SANITIZE "Build with -fsanitize=address,undefined" OFF)
 option(POSEMATCHER_INPLACE "Place the built module in the source tree (posematcher/)" OFF)
 
