@@ -8,6 +8,7 @@ from posematcher.model import (CoarseMatcher, FineMatcher, IOLayer, OnePoseLayer
                                PositionEncodingSine2D, ResNetFPN)
 from posematcher.model._utils import (cell_centers, run_fp32, sample_points, sample_windows,
                                       spatial_expectation)
+from tests.tolerance import assert_close_scaled
 
 
 class TestResNetFPN:
@@ -40,7 +41,8 @@ class TestResNetFPN:
             a = net(x)
             net = net.to(memory_format=torch.channels_last)
             b = net(x.contiguous(memory_format=torch.channels_last))
-        torch.testing.assert_close(a[0], b[0], atol=1e-5, rtol=1e-5)
+        assert_close_scaled(a[0], b[0])
+        assert_close_scaled(a[1], b[1])
 
 
 def _loftr_pe(d_model, max_shape):

@@ -8,6 +8,7 @@ from posematcher.model._utils import cell_centers
 from posematcher.ops import num_kept
 from posematcher.train import PoseMatcherLoss
 from tests.factories import model_batch, tiny_model_config
+from tests.tolerance import assert_close_scaled
 
 
 def tiny(**parts) -> PoseMatcher:
@@ -82,7 +83,7 @@ class TestShapes:
             a = model(batch)
             b = model(precomputed(model, batch))
         for k, v in tensors_of(a).items():
-            torch.testing.assert_close(b[k], v, atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(b[k], v, msg=k)
 
     def test_onepose_layers(self):
         model = tiny(transformer={"layer_type": "onepose"}).eval()
@@ -284,7 +285,7 @@ class TestSyntheticCorrespondence:
         torch.testing.assert_close(t["feat_c"], fc.flatten(2).transpose(1, 2), atol=1e-6, rtol=0)
         fine_at_centres = torch.nn.functional.interpolate(ff, scale_factor=0.25, mode="bilinear",
                                                           align_corners=False)  # fine cells 4j+1.5 = pixel 8j+3.5
-        torch.testing.assert_close(t["feat_f"], fine_at_centres.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-5)
+        assert_close_scaled(t["feat_f"], fine_at_centres.flatten(2).transpose(1, 2))
         m = model.coarse_matcher(t["feat_c"], t["feat_c"], dense=False)["matches"]
         assert torch.equal(m.idx_i, m.idx_o)  # only ever the true cell
 
@@ -377,10 +378,10 @@ class TestRefine:
                                  pred["obj_feat_f"].gather(1, sel[..., None].expand(-1, -1, cf)), msk)
         for k in ("center", "valid", "expec", "kpts"):
             assert r["ref_" + k].shape == full[k].shape
-            torch.testing.assert_close(r["ref_" + k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(r["ref_" + k], full[k], msg=k)
             assert not r["ref_" + k][~msk].any(), k
         for k in ("map", "dT", "dz", "zoom_logits"):
-            torch.testing.assert_close(r["ref_" + k] if k == "map" else r[k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(r["ref_" + k] if k == "map" else r[k], full[k], msg=k)
 
     def test_gt_padding_in_training(self):
         model = tiny()
@@ -438,8 +439,8 @@ class TestObjectCache:
             layer = model.layers[0]
             a_i, a_o = layer(x_i, x_o, None, mask)
             b_i, b_o = layer.forward_prepared(x_i, layer.prepare_object(x_o, mask))
-        torch.testing.assert_close(b_i, a_i, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(b_o[mask], a_o[mask], atol=1e-5, rtol=1e-5)
+        assert_close_scaled(b_i, a_i)
+        assert_close_scaled(b_o[mask], a_o[mask])
 
     def test_kernel_and_torch_caches_agree(self):
         a = tiny().eval()
