@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..ops._validate import check_backend
 from ..ops.attention import EPS, linear_attention
 
 __all__ = ["LinearAttention", "swap_linear_attention"]
@@ -29,6 +30,8 @@ class LinearAttention(nn.Module):
 
     Args:
         eps: added to the normaliser. Default: 1e-6.
+        backend: ``"auto"`` (the kernel where it applies), ``"core"`` or ``"torch"`` (the reference), as
+            :func:`posematcher.ops.linear_attention`.  Every path returns a contiguous tensor.
 
     Shapes:
         queries ``[N, L, H, D]``, keys ``[N, S, H, D]``, values ``[N, S, H, Dv]``, q_mask ``[N, L]``,
@@ -42,21 +45,24 @@ class LinearAttention(nn.Module):
         torch.Size([2, 6, 8, 4])
     """
 
-    def __init__(self, eps: float = EPS) -> None:
+    def __init__(self, eps: float = EPS, *, backend: str = "auto") -> None:
         super().__init__()
+        check_backend(backend)
         self.eps = eps
+        self.backend = backend
 
     def forward(self, queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
                 q_mask: torch.Tensor | None = None, kv_mask: torch.Tensor | None = None) -> torch.Tensor:
         q_mask, kv_mask = _as_bool_mask(q_mask), _as_bool_mask(kv_mask)
         dtype = queries.dtype if isinstance(queries, torch.Tensor) else None
         if dtype in _HALF:
-            out = linear_attention(queries.float(), keys.float(), values.float(), q_mask, kv_mask, eps=self.eps)
+            out = linear_attention(queries.float(), keys.float(), values.float(), q_mask, kv_mask,
+                                   backend=self.backend, eps=self.eps)
             return out.to(dtype)
-        return linear_attention(queries, keys, values, q_mask, kv_mask, eps=self.eps)
+        return linear_attention(queries, keys, values, q_mask, kv_mask, backend=self.backend, eps=self.eps)
 
     def extra_repr(self) -> str:
-        return f"eps={self.eps}"
+        return f"eps={self.eps}" + ("" if self.backend == "auto" else f", backend={self.backend!r}")
 
 
 def swap_linear_attention(model: nn.Module) -> int:

@@ -37,7 +37,9 @@ def _phi(x: torch.Tensor) -> torch.Tensor:
 
 def linear_attention_ref(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_mask: torch.Tensor | None = None,
                          kv_mask: torch.Tensor | None = None, eps: float = EPS) -> torch.Tensor:
-    """Pure-torch reference of :func:`linear_attention` (differentiable by autograd)."""
+    """Pure-torch reference of :func:`linear_attention` (differentiable by autograd).  Returns a contiguous
+    ``[B, L, H, Dv]`` tensor, as the kernel does (the einsum's own result is ``[B, H, L, Dv]`` in memory, and
+    LoFTR's layers ``.view`` the attention output)."""
     qp, kp = _phi(q), _phi(k)
     if q_mask is not None:
         qp = qp * q_mask[:, :, None, None].to(qp.dtype)
@@ -46,7 +48,7 @@ def linear_attention_ref(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_ma
         kp, v = kp * m, v * m
     kv = torch.einsum("bshd,bshv->bhdv", kp, v)
     z = torch.einsum("blhd,bhd->blh", qp, kp.sum(dim=1)) + eps
-    return torch.einsum("blhd,bhdv->blhv", qp, kv) / z[..., None]
+    return (torch.einsum("blhd,bhdv->blhv", qp, kv) / z[..., None]).contiguous()
 
 
 def io_attention_ref(q_i, k_i, v_i, q_o, k_o, v_o, mask_i=None, mask_o=None, eps: float = EPS):

@@ -58,6 +58,25 @@ class TestLinearAttentionModule:
         qm, km = torch.tensor([[True, False, True]]), torch.tensor([[True, True, False, True]])
         assert torch.autograd.gradcheck(lambda a, b, c: LinearAttention()(a, b, c, qm, km), (q, k, v))
 
+    @pytest.mark.parametrize("backend", ["torch", pytest.param("core", marks=requires_core)])
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+    def test_output_is_contiguous(self, backend, dtype):
+        """kornia's LoFTR layers ``.view`` the attention output: every path returns a contiguous [N, L, H, D]."""
+        q, k, v = (t.to(dtype) for t in qkv(2, 5, 7, 3, 4))
+        m = random_mask(2, 7, 0.7, seed=1, min_valid=1)
+        for masks in ((None, None), (None, m)):
+            out = LinearAttention(backend=backend)(q, k, v, *masks)
+            assert out.shape == (2, 5, 3, 4) and out.dtype == dtype
+            assert out.is_contiguous()
+            assert out.view(2, 5, 12).shape == (2, 5, 12)
+        want = linear_attention_ref(*(t.float() for t in (q, k, v)), None, m)
+        tol = {"atol": 1e-2, "rtol": 1e-2} if dtype == torch.bfloat16 else {}
+        torch.testing.assert_close(out.float(), want, **tol)
+
+    def test_backend_is_checked(self):
+        with pytest.raises(ValueError, match="backend"):
+            LinearAttention(backend="cuda")
+
 
 class TestKorniaParity:
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -76,7 +95,9 @@ class TestKorniaParity:
         for a, b in zip(go, gr):
             assert (a - b).abs().max() <= 1e-5 * max(1.0, b.abs().max().item())
 
-    def test_swap_replaces_kornia_modules(self):
+    @staticmethod
+    def _transformers():
+        """kornia's LocalFeatureTransformer twice, with the same weights."""
         from kornia.feature.loftr.loftr_module.transformer import LocalFeatureTransformer
 
         cfg = {"d_model": 32, "d_ffn": 32, "nhead": 4, "layer_names": ["self", "cross"], "attention": "linear"}
@@ -84,13 +105,28 @@ class TestKorniaParity:
         ref = LocalFeatureTransformer(cfg).eval()
         ours = LocalFeatureTransformer(cfg).eval()
         ours.load_state_dict(ref.state_dict())
-        assert swap_linear_attention(ours) == 2
-        assert swap_linear_attention(ours) == 0
-        assert all(isinstance(layer.attention, LinearAttention) for layer in ours.layers)
+        return ref, ours
+
+    @staticmethod
+    def _assert_same_outputs(ours, ref):
         f0, f1 = torch.randn(1, 30, 32), torch.randn(1, 20, 32)
         m0, m1 = random_mask(1, 30, 0.8, seed=3, min_valid=1), random_mask(1, 20, 0.8, seed=4, min_valid=1)
         for a, b in zip(ours(f0, f1, m0, m1), ref(f0, f1, m0, m1)):
             assert (a - b).abs().max() <= 1e-5
+
+    def test_torch_backend_inside_kornia_loftr(self):
+        """The torch fallback inside kornia's LocalFeatureTransformer (which ``.view``s the attention output)."""
+        ref, ours = self._transformers()
+        for layer in ours.layers:
+            layer.attention = LinearAttention(eps=float(layer.attention.eps), backend="torch")
+        self._assert_same_outputs(ours, ref)
+
+    def test_swap_replaces_kornia_modules(self):
+        ref, ours = self._transformers()
+        assert swap_linear_attention(ours) == 2
+        assert swap_linear_attention(ours) == 0
+        assert all(isinstance(layer.attention, LinearAttention) for layer in ours.layers)
+        self._assert_same_outputs(ours, ref)
 
 
 class TestIOAttentionModule:
