@@ -123,10 +123,20 @@ class TestPruning:
         out = tiny()(batch)
         for b in range(2):
             assert gt[b] <= set(out["kept_idx"][b].tolist())
-        # and not forced when the option is off
-        model = tiny(transformer={"prune_keep_gt": False})
-        out_off = model(batch)
-        assert out_off["kept_idx"].shape == (2, 16)
+
+    def test_gt_points_not_forced_when_the_option_is_off(self):
+        """prune_keep_gt=False: the GT matches change nothing in the pruning (the same points are kept as for
+        the batch without them), and here that drops some GT points that the option would keep."""
+        batch = model_batch(B=2)
+        gt = [set(g[g >= 0].tolist()) for g in batch["gt_match"]]
+        no_gt = {k: v for k, v in batch.items() if k != "gt_match"}
+        model = tiny(transformer={"prune_keep_gt": False})   # training mode, as the forced pruning needs
+        with torch.no_grad():
+            off, plain = model(batch), model(no_gt)
+        assert torch.equal(off["kept_idx"], plain["kept_idx"])
+        for a, b in zip(off["prune_idx"], plain["prune_idx"]):
+            assert torch.equal(a, b)
+        assert any(not gt[b] <= set(off["kept_idx"][b].tolist()) for b in range(2))
 
     def test_score_is_confidence_column_sum(self):
         """At the last layer obj_score is the column sum of the dense P."""

@@ -9,8 +9,11 @@ from posematcher.ops import dual_softmax_dense, io_attention_ref, linear_attenti
 from tests.conftest import requires_core
 from tests.factories import io_inputs, match_features, qkv, random_mask
 
-kornia_la = pytest.importorskip("kornia.feature.loftr.loftr_module.linear_attention",
-                                reason="kornia not installed (optional test dependency)")
+
+def kornia_la():
+    """kornia's linear attention module; skips the calling test (only it) when kornia is not installed."""
+    return pytest.importorskip("kornia.feature.loftr.loftr_module.linear_attention",
+                               reason="kornia not installed (optional test dependency)")
 
 
 class TestLinearAttentionModule:
@@ -79,6 +82,10 @@ class TestLinearAttentionModule:
 
 
 class TestKorniaParity:
+    @pytest.fixture(autouse=True)
+    def _needs_kornia(self):
+        kornia_la()
+
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     @pytest.mark.parametrize("masks", [False, True])
     @pytest.mark.parametrize("L,S", [(7, 9), (40, 300)])  # S > H*D takes kornia's dense-GEMM branch
@@ -86,7 +93,7 @@ class TestKorniaParity:
         q, k, v = qkv(2, L, S, 8, 32 if S > 256 else 4, dtype=dtype, seed=L + S, requires_grad=True)
         qm = random_mask(2, L, 0.7, seed=1, min_valid=1) if masks else None
         km = random_mask(2, S, 0.7, seed=2, min_valid=1) if masks else None
-        ref = kornia_la.LinearAttention()(q, k, v, qm, km)
+        ref = kornia_la().LinearAttention()(q, k, v, qm, km)
         ours = LinearAttention()(q, k, v, qm, km)
         assert (ours - ref).abs().max() <= 1e-5
         g = torch.randn_like(ref)

@@ -93,12 +93,21 @@ class TestRealNetwork:
             if res.R is not None:
                 assert res.R.shape == (3, 3) and res.t.shape == (3,) and np.isfinite(res.t).all()
 
-    def test_batch(self, model, template):
-        est = PoseEstimator(template, model=model, crop_size=64)
-        img = np.zeros((64, 64, 3), np.uint8)
-        out = est.estimate_batch([{"image": img, "K": K}, (img, K, [0, 0, 32, 32]), (img, K)], progress=False)
+    def test_batch(self, template):
+        """Each query of a batch (dict or tuple, with or without a box) gives what estimate gives it alone."""
+        loose = tiny_pose_model(coarse={"threshold": 0.0})   # every mutual nearest neighbour is a match
+        est = PoseEstimator(template, model=loose, crop_size=64, refine="none")
+        img = np.random.default_rng(2).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        box = [0, 0, 32, 32]
+        out = est.estimate_batch([{"image": img, "K": K}, (img, K, box), (img, K)], progress=False)
         assert len(out) == 3 and all(isinstance(r, PoseResult) for r in out)
-        assert out[0].n_matches == out[2].n_matches
+        whole, boxed = est.estimate(img, K), est.estimate(img, K, box)
+        assert whole.n_matches > 0 and boxed.n_matches > 0
+        for got, want in zip(out, (whole, boxed, whole)):
+            assert got.n_matches == want.n_matches
+            assert np.array_equal(got.matches["conf"], want.matches["conf"])
+            assert np.array_equal(got.matches["kpts2d"], want.matches["kpts2d"])
+        assert not np.array_equal(out[1].matches["kpts2d"], out[0].matches["kpts2d"])   # the box was used
 
     def test_no_match_gives_a_reason(self, template):
         # threshold 1: no dual-softmax confidence reaches it, so there is no match
@@ -291,11 +300,18 @@ class TestInputs:
         with pytest.raises(ValueError, match="K"):
             PoseEstimator(template, model=model).estimate(np.zeros((64, 64, 3), np.uint8), np.eye(2))
 
-    def test_accepts_float_and_tensor_images(self, model, template):
-        est = PoseEstimator(template, model=model, crop_size=64)
-        a = est.estimate(np.zeros((64, 64, 3), np.float32), K)
-        b = est.estimate(torch.zeros(3, 64, 64), K)
-        assert a.n_matches == b.n_matches
+    def test_accepts_float_and_tensor_images(self, template):
+        """uint8 HWC, float HWC in [0, 1] and a float [3, H, W] tensor of the same picture: the same matches."""
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        est = PoseEstimator(template, model=loose, crop_size=64, refine="none")
+        u8 = np.random.default_rng(3).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        f = u8.astype(np.float32) / 255.0
+        a = est.estimate(u8, K)
+        b = est.estimate(f, K)
+        c = est.estimate(torch.from_numpy(f).permute(2, 0, 1), K)
+        assert a.n_matches > 0
+        for r in (b, c):
+            assert r.n_matches == a.n_matches and np.array_equal(r.matches["conf"], a.matches["conf"])
 
     @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
                                     {"precision": "fp16"}, {"retrieval_views": -1}, {"retrieval_views": True},

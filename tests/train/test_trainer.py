@@ -1,3 +1,4 @@
+import math
 import signal
 
 import pytest
@@ -138,7 +139,7 @@ class TestFit:
         res = tr.fit()
         assert res["step"] == 7 and res["total_steps"] == 7 and res["finished"]
         rows = read_csv(tmp_path / "log.csv")
-        assert all(float(r["loss"]) == float(r["loss"]) for r in rows)  # finite
+        assert all(math.isfinite(float(r["loss"])) for r in rows)
         assert float(rows[-1]["lr"]) < float(rows[0]["lr"]) * 2
 
     def test_grad_clip_bounds_the_gradient(self, tmp_path, one_thread):
