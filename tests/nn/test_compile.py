@@ -78,7 +78,9 @@ class TestCompile:
         assert ex.graph_break_count == 0, ex.break_reasons
         assert ex.graph_count == 1
 
-    @pytest.mark.parametrize("backend", ["eager", "aot_eager"])
+    # inductor (torch.compile's default backend) compiles C++ for ~40 s on a busy 2-core machine: slow-marked,
+    # run it with `pytest -m slow tests/nn/test_compile.py`.
+    @pytest.mark.parametrize("backend", ["eager", "aot_eager", pytest.param("inductor", marks=pytest.mark.slow)])
     def test_fullgraph_matches_eager(self, backend):
         torch._dynamo.reset()
         torch.manual_seed(0)
