@@ -128,11 +128,20 @@ def register_summary(sub: argparse._SubParsersAction) -> None:
                        description="Writes RUN_DIR/summary.json (steps, samples, hours, losses, validation) and "
                                    "RUN_DIR/loss_curve.png from RUN_DIR/log.csv and val.csv, and prints the summary.")
     p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--publish", metavar="DIR", default=None,
+                   help="also write NAME.train_config.json, NAME.train_summary.json, NAME.loss_curve.png and "
+                        "NAME.val.csv to DIR, with relative paths only (for shipping next to weights)")
+    p.add_argument("--name", default=None, help="file name stem for --publish (e.g. cpu_small)")
     p.set_defaults(func=cmd_summary)
 
 
 def cmd_summary(args: argparse.Namespace) -> int:
-    from .summary import write_summary
+    from .summary import publish_run, write_summary
 
+    if args.publish is not None and not args.name:
+        raise ValueError("--name: expected a file name stem with --publish (e.g. --name cpu_small)")
     print(json.dumps(write_summary(args.run_dir), indent=2))
+    if args.publish is not None:
+        for path in publish_run(args.run_dir, args.publish, args.name):
+            print(f"wrote {path}", file=sys.stderr)
     return 0

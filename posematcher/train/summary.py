@@ -6,19 +6,27 @@ logged steps), ``loss_first`` / ``loss_last`` (means of the first / last 5% of t
 row), ``val`` (the last validation row) and ``val_best`` (the best value of each validation metric).
 
 Usage: ``python -m posematcher train-summary RUN_DIR`` (the trainer also refreshes it at the end of a session
-and at epoch ends).
+and at epoch ends).  ``posematcher train-summary RUN_DIR --publish DIR --name NAME`` also writes the files that
+ship next to published weights (:func:`publish_run`: ``NAME.train_config.json``, ``NAME.train_summary.json``,
+``NAME.loss_curve.png``, ``NAME.val.csv``) with every path made relative (:func:`portable_path`), so that no
+published file carries a machine's paths.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import statistics
 from pathlib import Path
 from typing import Any
 
 from .logger import read_csv
 
-__all__ = ["summarize", "write_summary"]
+__all__ = ["summarize", "write_summary", "portable_path", "publish_run", "CONFIG_PATH_FIELDS"]
+
+# The TrainConfig fields that hold paths (made relative in published configs).
+CONFIG_PATH_FIELDS = ("data", "out", "val_data", "init_weights")
 
 
 def _num(s: str) -> float:
@@ -162,3 +170,50 @@ def write_summary(run_dir: str | Path) -> dict[str, Any]:
         s["loss_curve"] = "loss_curve.png" if _plot(d, rows, read_csv(d / "val.csv"), d / "loss_curve.png") else None
     atomic_write_text(d / "summary.json", json.dumps(s, indent=2) + "\n")
     return s
+
+
+def portable_path(path: str, root: str | Path | None = None) -> str:
+    """``path`` as it may appear in a published file: "" stays ""; a path under ``root`` (default: the current
+    directory) becomes relative to it; any other absolute path keeps its last two components
+    (``/mnt/x/cache/train_bop`` -> ``cache/train_bop``).  POSIX separators."""
+    if not path:
+        return path
+    p = Path(os.path.normpath(path))
+    if not p.is_absolute():
+        return p.as_posix()
+    base = Path(os.path.abspath(root if root is not None else os.getcwd()))
+    try:
+        rel = p.relative_to(base)
+    except ValueError:
+        rel = Path(*p.parts[-2:]) if len(p.parts) > 2 else Path(p.name)
+    return rel.as_posix() if rel.parts else "."
+
+
+def publish_run(run_dir: str | Path, dest: str | Path, name: str, root: str | Path | None = None) -> list[Path]:
+    """Writes the files that ship next to a run's published weights into ``dest``: ``NAME.train_config.json``
+    (the run's ``config.json``, :data:`CONFIG_PATH_FIELDS` through :func:`portable_path`),
+    ``NAME.train_summary.json`` (:func:`summarize`, ``run_dir`` likewise) and, when the run has them,
+    ``NAME.loss_curve.png`` and ``NAME.val.csv``.  Returns the written paths."""
+    from .checkpoint import atomic_write_text
+
+    d, out = Path(run_dir), Path(dest)
+    if not name or "/" in name or name.startswith("."):
+        raise ValueError(f"name: expected a file name stem like 'cpu_small', got {name!r}")
+    cfg_path = d / "config.json"
+    if not cfg_path.is_file():
+        raise ValueError(f"run_dir: {str(d)!r} has no config.json (expected a training run directory)")
+    cfg = json.loads(cfg_path.read_text())
+    for key in CONFIG_PATH_FIELDS:
+        if isinstance(cfg.get(key), str):
+            cfg[key] = portable_path(cfg[key], root)
+    summary = summarize(d)
+    summary["run_dir"] = portable_path(str(d.absolute()), root)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / f"{name}.train_config.json", out / f"{name}.train_summary.json"]
+    atomic_write_text(written[0], json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(written[1], json.dumps(summary, indent=2) + "\n")
+    for src, suffix in ((d / "loss_curve.png", "loss_curve.png"), (d / "val.csv", "val.csv")):
+        if src.is_file():
+            shutil.copyfile(src, out / f"{name}.{suffix}")
+            written.append(out / f"{name}.{suffix}")
+    return written
