@@ -33,6 +33,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from ..fileio import atomic_write_text
 from .geometry import check_K, check_pose
 from .objects import ObjectModel, load_mesh
 
@@ -49,16 +50,15 @@ _IMG_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
 
 def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    """Writes ``obj`` as JSON atomically (:func:`posematcher.fileio.atomic_write_text`), dicts and lists in
+    bop_toolkit's layout."""
     if isinstance(obj, dict):    # bop_toolkit's layout: one top-level entry a line
         text = "{\n" + ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v)}" for k, v in obj.items()) + "\n}\n"
     elif isinstance(obj, list):
         text = "[\n" + ",\n".join(f"  {json.dumps(v)}" for v in obj) + "\n]\n"
     else:
         text = json.dumps(obj)
-    tmp.write_text(text)
-    tmp.replace(path)
+    atomic_write_text(path, text)
 
 
 def mask_bbox(mask: np.ndarray) -> list[int]:

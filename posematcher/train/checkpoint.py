@@ -9,10 +9,10 @@
   ``state_dict``, the optimiser's param groups and non-tensor state, the Python/NumPy RNG scalars, the run's
   config and any extra values.
 
-Nothing is ever unpickled (safetensors and JSON only).  A checkpoint is written to a hidden temporary file in
-the same directory, flushed and fsync'ed, then renamed over its final name with :func:`os.replace` (atomic on
-POSIX): a crash while writing leaves at worst a stray temporary file, which is never taken for a checkpoint
-and is deleted by the next save.
+Nothing is ever unpickled (safetensors and JSON only).  A checkpoint is written atomically
+(:func:`posematcher.fileio.atomic_write`: a hidden temporary file in the same directory, fsync'ed, renamed with
+:func:`os.replace`): a crash while writing leaves at worst a stray temporary file, which is never taken for a
+checkpoint and is deleted by the next save.
 
 Example:
     >>> import tempfile, torch
@@ -29,7 +29,6 @@ import json
 import os
 import random
 import re
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,8 +36,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..fileio import atomic_write
+
 __all__ = ["FORMAT", "Checkpoint", "save_checkpoint", "load_checkpoint", "latest_checkpoint", "list_checkpoints",
-           "capture_rng", "restore_rng", "rng_to_json", "rng_from_json", "atomic_write_bytes", "atomic_write_text", "checkpoint_path"]
+           "capture_rng", "restore_rng", "rng_to_json", "rng_from_json", "checkpoint_path"]
 
 FORMAT = "posematcher-train-checkpoint/1"
 _NAME = re.compile(r"^step_(\d{9})\.safetensors$")
@@ -66,48 +67,6 @@ def list_checkpoints(ckpt_dir: str | Path) -> list[tuple[int, Path]]:
         return []
     out = [(int(m.group(1)), d / n) for n in os.listdir(d) if (m := _NAME.match(n))]
     return sorted(out)
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic(path: Path, write) -> None:
-    """Runs ``write(tmp_path)`` then fsyncs and renames ``tmp_path`` onto ``path``; the temp file is removed on
-    any error, so ``path`` is either its old content or the complete new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Writes ``data`` to ``path`` atomically (temp file + fsync + :func:`os.replace`)."""
-    _atomic(Path(path), lambda p: Path(p).write_bytes(data))
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 # ---- RNG states ------------------------------------------------------------------------------------------------
@@ -218,7 +177,7 @@ def save_checkpoint(ckpt_dir: str | Path, step: int, model_state: dict[str, torc
 
     d = Path(ckpt_dir)
     path = checkpoint_path(d, step)
-    _atomic(path, lambda p: save_file(tensors, str(p), metadata=metadata))
+    atomic_write(path, lambda p: save_file(tensors, str(p), metadata=metadata))
     for n in os.listdir(d):  # stray temporary files of a killed writer (a single writer per run directory)
         if n.startswith(".step_") and ".tmp-" in n:
             try:

@@ -8,9 +8,10 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 from pathlib import Path
 from typing import Any, Mapping
+
+from ..fileio import atomic_write
 
 __all__ = ["CSVLogger", "TensorBoardLogger", "read_csv"]
 
@@ -58,15 +59,16 @@ class CSVLogger:
                 header = next(csv.reader(fh), None)
             rows = [r for r in read_csv(self.path) if r.get("step", "").isdigit() and int(r["step"]) <= keep_until_step]
             self.columns = header
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        with open(tmp, "w", newline="") as fh:
-            if self.columns:
-                w = csv.writer(fh)
-                w.writerow(self.columns)
-                for r in rows:
-                    w.writerow([r.get(c, "") for c in self.columns])
-        os.replace(tmp, self.path)
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as fh:
+                if self.columns:
+                    w = csv.writer(fh)
+                    w.writerow(self.columns)
+                    for r in rows:
+                        w.writerow([r.get(c, "") for c in self.columns])
+
+        atomic_write(self.path, write)
         self._fh = open(self.path, "a", newline="")
         self._w = csv.writer(self._fh)
 

@@ -152,16 +152,18 @@ def _plot(run_dir: Path, rows: list[dict[str, str]], val: list[dict[str, str]], 
         ax2.grid(True, alpha=0.3)
         ax2.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    from ..fileio import atomic_write
+
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+    finally:
+        plt.close(fig)
     return True
 
 
 def write_summary(run_dir: str | Path) -> dict[str, Any]:
     """Writes ``summary.json`` and (when matplotlib imports and there are rows) ``loss_curve.png``."""
-    from .checkpoint import atomic_write_text
+    from ..fileio import atomic_write_text
 
     d = Path(run_dir)
     s = summarize(d)
@@ -194,7 +196,7 @@ def publish_run(run_dir: str | Path, dest: str | Path, name: str, root: str | Pa
     (the run's ``config.json``, :data:`CONFIG_PATH_FIELDS` through :func:`portable_path`),
     ``NAME.train_summary.json`` (:func:`summarize`, ``run_dir`` likewise) and, when the run has them,
     ``NAME.loss_curve.png`` and ``NAME.val.csv``.  Returns the written paths."""
-    from .checkpoint import atomic_write_text
+    from ..fileio import atomic_write_text
 
     d, out = Path(run_dir), Path(dest)
     if not name or "/" in name or name.startswith("."):

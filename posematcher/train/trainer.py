@@ -36,8 +36,9 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from ..fileio import atomic_write, atomic_write_text
 from ..ops.cpu import resolve_precision
-from .checkpoint import (atomic_write_text, capture_rng, latest_checkpoint, list_checkpoints, load_checkpoint,
+from .checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, load_checkpoint,
                          restore_rng, rng_from_json, rng_to_json, save_checkpoint)
 from .config import RESUME_MUTABLE, TrainConfig
 from .distributed import DistInfo, all_gather_json, all_reduce_sum, barrier, broadcast_flag, init_distributed
@@ -253,9 +254,7 @@ class Trainer:
         return path
 
     def _export_weights(self) -> None:
-        dst = self.run_dir / "weights.safetensors"
-        tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
-        try:
+        def write(tmp: Path) -> None:
             if hasattr(self.model, "save_weights"):
                 self.model.save_weights(tmp)
             else:
@@ -263,10 +262,8 @@ class Trainer:
 
                 save_file({k: v.detach().cpu().contiguous().clone() for k, v in self.model.state_dict().items()},
                           str(tmp))
-            os.replace(tmp, dst)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+
+        atomic_write(self.run_dir / "weights.safetensors", write)
 
     def load(self, path: str | Path) -> None:
         """Restores model, optimiser, scheduler, position and this rank's RNG states from a checkpoint."""
