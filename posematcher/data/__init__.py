@@ -10,6 +10,7 @@ Submodules are imported lazily (``from posematcher.data import Renderer`` import
 * :mod:`.generate` -- ``render_training_set`` (``posematcher render``), ``make_hope_benchmark``
 * :mod:`.geometry`, :mod:`.textures` -- camera/pose helpers, procedural textures
 * :mod:`.procedural` -- ``textured_box``, a procedurally textured object needing no optional package (the demo's)
+* :mod:`.pnp` -- ``solve_pnp`` (EPnP RANSAC + LM; the estimator's and validation's; ``posematcher.pose.pnp``)
 """
 from __future__ import annotations
 

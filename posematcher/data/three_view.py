@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 from torch.utils.data import Dataset
 
+from ..grid import coarse_cell_centres
 from .bop import BopDataset, BopInstance
 from .geometry import (apply_affine, axis_angle, backproject, compose_affine, crop_affine, crop_K, fibonacci_sphere,
                        inplane_rotation, look_at, pairwise_rotation_angles_deg, project, random_rotation, to_object)
@@ -123,15 +124,6 @@ def sample_template_points(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, R
     uv = np.stack([us, vs], 1).astype(np.float64)
     pts = to_object(backproject(uv, depth[vs, us], K), R, t)
     return uv, pts
-
-
-def coarse_cell_centres(height: int, width: int, stride: int = 8) -> np.ndarray:
-    """Centres [Hc * Wc, 2] (u, v) of the coarse cells of an image, row-major: ``(s j + (s - 1) / 2, ...)``."""
-    if height % stride or width % stride:
-        raise ValueError(f"height, width: expected multiples of stride {stride}, got {height}x{width}")
-    jj, ii = np.meshgrid(np.arange(width // stride), np.arange(height // stride))
-    c = (stride - 1) / 2.0
-    return np.stack([jj.reshape(-1) * stride + c, ii.reshape(-1) * stride + c], 1).astype(np.float64)
 
 
 def _depth_bracket(depth: np.ndarray, valid: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,7 @@ from typing import Callable, TypeVar
 import torch
 import torch.nn.functional as F
 
-__all__ = ["run_fp32", "backend_of", "pixel_to_grid", "sample_points", "cell_centers", "window_offsets",
+__all__ = ["run_fp32", "backend_of", "pixel_to_grid", "sample_points", "window_offsets",
            "sample_windows", "spatial_expectation"]
 
 T = TypeVar("T")
@@ -57,14 +57,6 @@ def sample_points(fmap: torch.Tensor, uv: torch.Tensor, size: tuple[int, int]) -
         grid = pixel_to_grid(uv.to(fmap.dtype), size)[:, :, None, :]  # [B, P, 1, 2]
         out = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out[..., 0].transpose(1, 2).to(dt)
-
-
-def cell_centers(hc: int, wc: int, stride: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """Pixel centres ``[hc * wc, 2]`` (u, v) of the cells of a stride-``stride`` grid, row-major."""
-    y, x = torch.meshgrid(torch.arange(hc, device=device, dtype=dtype), torch.arange(wc, device=device, dtype=dtype),
-                          indexing="ij")
-    off = (stride - 1) / 2.0
-    return torch.stack([x.reshape(-1) * stride + off, y.reshape(-1) * stride + off], dim=-1)
 
 
 def window_offsets(window: int, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -10,7 +10,8 @@ import torch.nn as nn
 
 from .. import ops
 from ..ops._validate import check_tensor
-from ._utils import backend_of, cell_centers, run_fp32, sample_points
+from ..grid import cell_centres
+from ._utils import backend_of, run_fp32, sample_points
 from .backbone import ResNetFPN
 from .coarse_matcher import CoarseMatcher
 from .config import PoseMatcherConfig
@@ -483,7 +484,7 @@ class PoseMatcher(nn.Module):
 
         cm = self.coarse_matcher(x_i, x_o, None, None if bool(m_cur.all()) else m_cur, dense=dense)
         m = cm["matches"]
-        centers = cell_centers(hc, wc, stride, pts.device, torch.float32)  # [Nc, 2]
+        centers = cell_centres(hc, wc, stride, pts.device, torch.float32)  # [Nc, 2]
         match_o = idx[m.batch, m.idx_o]
         out: dict[str, Any] = {
             "image_size": size, "hw_c": (hc, wc), "feat_f": feat_f, "obj_feat_f": obj_f, "obj_pts3d": pts,

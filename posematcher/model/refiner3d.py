@@ -6,7 +6,8 @@ import math
 import torch
 import torch.nn as nn
 
-from ._utils import cell_centers, sample_windows, spatial_expectation
+from ..grid import cell_centres
+from ._utils import sample_windows, spatial_expectation
 from .io_layer import IOLayer
 from .patch_pnp import PatchPnPNet
 from .pose_refinement import project_centroid
@@ -81,7 +82,7 @@ class Refiner3D(nn.Module):
         acc = expec.new_zeros(B, hc * wc, 4).scatter_add(1, idx[..., None].expand(-1, -1, 4), vals)
         cnt = acc[..., 3:4]
         mean = acc[..., :3] / cnt.clamp(min=1.0)
-        cells = cell_centers(hc, wc, s, expec.device, expec.dtype)  # [Nc, 2]
+        cells = cell_centres(hc, wc, s, expec.device, expec.dtype)  # [Nc, 2]
         rel = (cells[None] - centroid[:, None, :]) * (2.0 / expec.new_tensor([W, H]))
         m = torch.cat([mean, (cnt > 0).to(expec.dtype), rel], dim=-1)  # [B, Nc, 6]
         return m.transpose(1, 2).reshape(B, self.MAP_CHANNELS, hc, wc)

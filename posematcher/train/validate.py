@@ -5,10 +5,11 @@ of PnP poses.
   (``gt_visible``) and its ground-truth projection ``gt_kpts[o]`` lies less than one cell (``stride`` pixels,
   Euclidean) from the centre of cell ``i``.  Precision = correct / predicted matches; recall = ground-truth
   cells (``gt_match >= 0``) with a correct prediction / ground-truth cells.
-* The pose of each sample is ``cv2.solvePnPRansac`` (EPnP minimal solver, ``reproj_px`` inlier threshold) on its
-  matches, refined by ``cv2.solvePnPRefineLM`` on the inliers; fewer than 6 matches or a RANSAC failure give no
-  pose (counted as a failure).  ADD (ADD-S for symmetric objects) is measured on the object's model points,
-  :func:`posematcher.ops.add_or_adds`, and accuracy at 0.1 of the diameter by :func:`posematcher.ops.accuracy_curve`.
+* The pose of each sample is the estimator's PnP (:func:`posematcher.data.pnp.solve_pnp`: EPnP RANSAC with a
+  ``reproj_px`` inlier threshold, LM refinement on the inliers) on its matches; fewer than 6 matches or a PnP
+  failure give no pose (counted as a failure).  ADD (ADD-S for symmetric objects) is measured on the object's
+  model points, :func:`posematcher.ops.add_or_adds`, and accuracy at 0.1 of the diameter by
+  :func:`posematcher.ops.accuracy_curve`.
 
 Every function returns sums (numerator, denominator) so that shards of several processes add up.
 """
@@ -20,23 +21,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.pnp import solve_pnp
+from ..grid import cell_centres
 from ..ops import accuracy_curve, add_or_adds
 
-__all__ = ["coarse_match_counts", "pnp_pose", "pnp_poses", "validate_posematcher", "cell_centres",
-           "MIN_PNP_MATCHES", "ObjectPoints"]
+__all__ = ["coarse_match_counts", "pnp_pose", "pnp_poses", "validate_posematcher", "MIN_PNP_MATCHES",
+           "ObjectPoints"]
 
 MIN_PNP_MATCHES = 6
 # obj_id -> (model points [P, 3] in mm, symmetric); None = use the sample's template points, not symmetric.
 ObjectPoints = Callable[[int], tuple[np.ndarray, bool]]
-
-
-def cell_centres(hw_c: tuple[int, int], stride: int, device=None) -> torch.Tensor:
-    """Pixel centres ``[Hc * Wc, 2]`` (u, v) of the coarse cells, row-major (pixel (u, v) = centre of column u)."""
-    hc, wc = int(hw_c[0]), int(hw_c[1])
-    y, x = torch.meshgrid(torch.arange(hc, device=device, dtype=torch.float32),
-                          torch.arange(wc, device=device, dtype=torch.float32), indexing="ij")
-    off = (stride - 1) / 2.0
-    return torch.stack([x.reshape(-1) * stride + off, y.reshape(-1) * stride + off], dim=-1)
 
 
 def coarse_match_counts(match_batch: torch.Tensor, match_idx_i: torch.Tensor, match_idx_o: torch.Tensor,
@@ -67,7 +61,7 @@ def coarse_match_counts(match_batch: torch.Tensor, match_idx_i: torch.Tensor, ma
         raise ValueError(f"gt_match: expected shape [B, Nc] = [{B}, {hc * wc}], got {list(gt_match.shape)}")
     dev = gt_kpts.device
     b, i, o = match_batch.to(dev), match_idx_i.to(dev), match_idx_o.to(dev)
-    centres = cell_centres((hc, wc), stride, dev)
+    centres = cell_centres(hc, wc, stride, dev)
     err = (gt_kpts[b, o].float() - centres[i]).norm(dim=-1)
     ok = err < float(stride)
     if gt_visible is not None:
@@ -81,36 +75,18 @@ def coarse_match_counts(match_batch: torch.Tensor, match_idx_i: torch.Tensor, ma
 
 def pnp_pose(pts2d: np.ndarray, pts3d: np.ndarray, K: np.ndarray, reproj_px: float = 8.0,
              iterations: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(R [3, 3], t [3])`` object-to-camera from 2D-3D matches, or None (too few matches, RANSAC failure).
-
-    EPnP inside RANSAC (``cv2.solvePnPRansac``), then Levenberg-Marquardt refinement on the inliers
-    (``cv2.solvePnPRefineLM``).  ``seed`` seeds OpenCV's RNG (RANSAC sampling) for reproducible validation.
-    """
-    import cv2
-
-    pts2d = np.ascontiguousarray(pts2d, dtype=np.float64).reshape(-1, 2)
-    pts3d = np.ascontiguousarray(pts3d, dtype=np.float64).reshape(-1, 3)
+    """``(R [3, 3], t [3])`` object-to-camera from 2D-3D matches, or None (fewer than :data:`MIN_PNP_MATCHES`
+    matches, or no pose): the estimator's :func:`posematcher.data.pnp.solve_pnp` (EPnP RANSAC + LM refinement on
+    the inliers; ``seed`` seeds OpenCV's RNG for reproducible validation)."""
+    pts2d = np.asarray(pts2d, dtype=np.float64).reshape(-1, 2)
+    pts3d = np.asarray(pts3d, dtype=np.float64).reshape(-1, 3)
     if pts2d.shape[0] != pts3d.shape[0]:
         raise ValueError(f"pts2d, pts3d: expected the same number of points, got {pts2d.shape[0]} and {pts3d.shape[0]}")
     if pts2d.shape[0] < MIN_PNP_MATCHES:
         return None
-    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    cv2.setRNGSeed(int(seed))
-    try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(pts3d, pts2d, K, None, iterationsCount=int(iterations),
-                                                 reprojectionError=float(reproj_px), confidence=0.999,
-                                                 flags=cv2.SOLVEPNP_EPNP)
-    except cv2.error:
-        return None
-    if not ok or inl is None or len(inl) < 4:
-        return None
-    inl = inl.reshape(-1)
-    rvec, tvec = cv2.solvePnPRefineLM(pts3d[inl], pts2d[inl], K, None, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
-    t = tvec.reshape(3)
-    if not (np.isfinite(R).all() and np.isfinite(t).all()):
-        return None
-    return R, t
+    res = solve_pnp(pts2d, pts3d, np.asarray(K, dtype=np.float64).reshape(3, 3), reproj_px=reproj_px,
+                    iterations=iterations, seed=seed)
+    return (res.R, res.t) if res.ok else None
 
 
 def pnp_poses(pred: Mapping[str, Any], K: torch.Tensor, reproj_px: float = 8.0, iterations: int = 200,

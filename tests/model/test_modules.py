@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from posematcher import ops
+from posematcher.grid import cell_centres
 from posematcher.model import (CoarseMatcher, FineMatcher, IOLayer, OnePoseLayer, PositionEncoding3D,
                                PositionEncodingSine2D, ResNetFPN)
-from posematcher.model._utils import (cell_centers, run_fp32, sample_points, sample_windows,
+from posematcher.model._utils import (run_fp32, sample_points, sample_windows,
                                       spatial_expectation)
 from tests.tolerance import assert_close_scaled
 
@@ -226,7 +227,7 @@ class TestCoarseMatcher:
 class TestSampling:
     def test_cell_centres_exact(self):
         fmap = torch.randn(2, 5, 4, 6)  # stride 8 of a 32 x 48 image
-        c = cell_centers(4, 6, 8)
+        c = cell_centres(4, 6, 8)
         s = sample_points(fmap, c[None].expand(2, -1, -1), (32, 48))
         torch.testing.assert_close(s, fmap.flatten(2).transpose(1, 2))
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from posematcher.model import PoseMatcher, PoseMatcherConfig, build_model
-from posematcher.model._utils import cell_centers
+from posematcher.grid import cell_centres
 from posematcher.ops import num_kept
 from posematcher.train import PoseMatcherLoss
 from tests.factories import model_batch, tiny_model_config
@@ -62,7 +62,7 @@ class TestShapes:
         assert torch.equal(out["match_idx_o"], out["kept_idx"][b, out["match_idx_kept"]])
         assert torch.equal(out["match_pts3d"], out["obj_pts3d"][b, out["match_idx_o"]])
         assert out["obj_mask"][b, out["match_idx_o"]].all()
-        torch.testing.assert_close(out["match_kpts2d_c"], cell_centers(8, 8, 8)[out["match_idx_i"]])
+        torch.testing.assert_close(out["match_kpts2d_c"], cell_centres(8, 8, 8)[out["match_idx_i"]])
         assert (out["match_kpts2d"] - out["match_kpts2d_c"]).abs().max() <= 4.0 + 1e-4
 
     def test_dense_training_keys(self):
@@ -288,7 +288,7 @@ class TestSyntheticCorrespondence:
         matcher recovers the cells (the >= 95% bar on discriminative features is in test_modules)."""
         model = tiny().eval()
         img = torch.rand(1, 3, 64, 64)
-        centers = cell_centers(8, 8, 8)[None]
+        centers = cell_centres(8, 8, 8)[None]
         with torch.no_grad():
             fc, ff = model.backbone(img)
             t = model.extract_template_features(img, centers)

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from posematcher.train.validate import cell_centres, coarse_match_counts, pnp_pose, validate_posematcher
+from posematcher.grid import cell_centres
+from posematcher.train.validate import coarse_match_counts, pnp_pose, validate_posematcher
 from tests.factories import random_rotations
 
 K_CAM = np.array([[300.0, 0, 63.5], [0, 300.0, 63.5], [0, 0, 1]])
@@ -20,7 +21,7 @@ def _scene(seed=0, n=400, size=128, stride=8):
     uv = cam @ K_CAM.T
     uv = uv[:, :2] / uv[:, 2:]
     hc = wc = size // stride
-    centres = cell_centres((hc, wc), stride).numpy()
+    centres = cell_centres(hc, wc, stride).numpy()
     d = np.linalg.norm(uv[None] - centres[:, None], axis=-1)  # [Nc, M]
     gt_match = np.where(d.min(1) < stride / 2, d.argmin(1), -1)
     return pts, R, t, uv, gt_match, centres, (hc, wc)
@@ -85,7 +86,7 @@ class _Oracle(torch.nn.Module):
         b, i = torch.nonzero(gm >= 0, as_tuple=True)
         o = gm[b, i] if self.good else torch.randint(0, batch["gt_kpts"].shape[1], (b.numel(),),
                                                      generator=torch.Generator().manual_seed(0))
-        centres = cell_centres((16, 16), 8)
+        centres = cell_centres(16, 16, 8)
         pts = batch["template_pts3d"].reshape(B, -1, 3)
         return {"image_size": (128, 128), "hw_c": (16, 16), "match_batch": b, "match_idx_i": i, "match_idx_o": o,
                 "match_kpts2d": centres[i], "match_pts3d": pts[b, o]}
