@@ -102,13 +102,6 @@ def _run_make_benchmark(args) -> int:
 
 # ------------------------------------------------------------------------------------------- shared flags
 
-def _ints(s: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in s.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-
-
 def _floats(n: int, what: str):
     def parse(s: str) -> tuple[float, ...]:
         try:
@@ -121,7 +114,7 @@ def _floats(n: int, what: str):
     return parse
 
 
-def _network_flags(p, template: bool = False) -> None:
+def _network_flags(p) -> None:
     p.add_argument("--weights", default=None,
                    help="network weights (.safetensors); default: posematcher/weights/cpu_small.safetensors when "
                         "present, else a seeded random initialisation (with a notice); 'random' forces it")
@@ -131,15 +124,6 @@ def _network_flags(p, template: bool = False) -> None:
     p.add_argument("--layer", choices=("io", "onepose"), default=None,
                    help="attention layer type (ablation; needs weights trained that way)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-
-
-def _overrides(args) -> dict:
-    ov: dict = {}
-    if getattr(args, "grayscale", False):
-        ov["backbone"] = {"grayscale": True}
-    if getattr(args, "layer", None):
-        ov.setdefault("transformer", {})["layer_type"] = args.layer
-    return ov
 
 
 def _threads(args) -> None:
@@ -295,18 +279,20 @@ def add_build_template(sub) -> None:
     p.add_argument("--crop", type=int, default=256, help="template crop size (default 256)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
-    _network_flags(p, template=True)
+    _network_flags(p)
     p.set_defaults(func=_run_build_template)
 
 
 def _run_build_template(args) -> int:
+    from posematcher.model.config import network_overrides
     from posematcher.pose import ReferenceViews, build_template
 
     _threads(args)
     views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
     tpl = build_template(views, weights=args.weights, max_points=args.points, sampling=args.sampling,
                          view_percent=args.view_percent, crop_size=args.crop, seed=args.seed,
-                         use_kernels=not args.no_kernels, overrides=_overrides(args) or None,
+                         use_kernels=not args.no_kernels,
+                         overrides=network_overrides(grayscale=args.grayscale, layer=args.layer) or None,
                          progress=not args.no_progress)
     tpl.save(args.out)
     print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views} of {len(views)} views of object "
@@ -357,8 +343,10 @@ def _run_estimate(args) -> int:
     K = _read_K(args)
     img = _read_image(args.image)
     tpl = Template.load(args.template)
-    ov = {"fine": {"enabled": True}} if args.refine == "2d" else None
-    est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels, overrides=ov,
+    from posematcher.model.config import network_overrides
+
+    est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels,
+                        overrides=network_overrides(refine=args.refine) or None,
                         crop_size=args.crop_size, reproj_px=args.reproj_px, refine=args.refine,
                         retrieval_views=args.retrieval_views, precision=args.precision)
     res = est.estimate(img, K, args.bbox)

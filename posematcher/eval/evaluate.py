@@ -32,6 +32,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from ..model.config import network_overrides as _network_overrides
+
 __all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
 
 METHODS = ("posematcher", "sift")
@@ -87,19 +89,9 @@ class EvalConfig:
 
 
 def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:
-    """The network config changes of the ablation flags."""
-    ov: dict[str, dict] = {}
-    if cfg.prune is not None:
-        ov.setdefault("transformer", {})["prune_keep"] = (round(1.0 - cfg.prune / 100.0, 6),) * (n_layers - 1)
-    if cfg.layer is not None:
-        ov.setdefault("transformer", {})["layer_type"] = cfg.layer
-    if cfg.match_threshold is not None:
-        ov["coarse"] = {"threshold": float(cfg.match_threshold)}
-    if cfg.grayscale:
-        ov["backbone"] = {"grayscale": True}
-    if cfg.refine == "2d":
-        ov["fine"] = {"enabled": True}
-    return ov
+    """The network config changes of the ablation flags (:func:`posematcher.model.config.network_overrides`)."""
+    return _network_overrides(prune=cfg.prune, layer=cfg.layer, match_threshold=cfg.match_threshold,
+                              grayscale=cfg.grayscale, refine=cfg.refine, n_layers=n_layers)
 
 
 def parse_objects(spec: str | Sequence | None, ds) -> tuple[int, ...] | None:

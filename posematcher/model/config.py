@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["BackboneConfig", "TransformerConfig", "CoarseConfig", "FineConfig", "RefinerConfig",
-           "PoseMatcherConfig", "PRESETS", "LAYER_TYPES"]
+           "PoseMatcherConfig", "PRESETS", "LAYER_TYPES", "network_overrides"]
 
 LAYER_TYPES = ("io", "onepose")
 _SCALES = ("sqrt_dim", "cosine")
@@ -308,3 +308,24 @@ def _cpu_small() -> PoseMatcherConfig:
 
 
 PRESETS = {"paper": _paper, "cpu_small": _cpu_small}
+
+
+def network_overrides(*, grayscale: bool = False, layer: str | None = None, prune: float | None = None,
+                      match_threshold: float | None = None, refine: str | None = None,
+                      n_layers: int = 3) -> dict[str, dict]:
+    """The network config changes (``{part: {field: value}}``, for ``load_model(overrides=...)``) of the CLI's and
+    the evaluation's network options: ``grayscale`` backbone input, attention ``layer`` type, ``prune`` (percent of
+    the object points dropped after each of the first ``n_layers - 1`` layers), coarse ``match_threshold``, and
+    ``refine="2d"`` (which needs the fine matcher).  Options left at their defaults add nothing."""
+    ov: dict[str, dict] = {}
+    if prune is not None:
+        ov.setdefault("transformer", {})["prune_keep"] = (round(1.0 - prune / 100.0, 6),) * (n_layers - 1)
+    if layer is not None:
+        ov.setdefault("transformer", {})["layer_type"] = layer
+    if match_threshold is not None:
+        ov["coarse"] = {"threshold": float(match_threshold)}
+    if grayscale:
+        ov["backbone"] = {"grayscale": True}
+    if refine == "2d":
+        ov["fine"] = {"enabled": True}
+    return ov

@@ -133,12 +133,6 @@ class Template:
 
         return PoseMatcherConfig.from_dict(self.meta["model_config"])
 
-    def nocs(self) -> np.ndarray:
-        """Normalised object coordinates ``[M, 3]`` in [0, 1] (the points in their bounding box): colours."""
-        p = self.pts3d.double().numpy()
-        lo, hi = p.min(0), p.max(0)
-        return (p - lo) / np.maximum(hi - lo, 1e-9)
-
     def to_batch(self, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
         """The precomputed-template keys of the model's input dict (docs/batch_format.md), batch of 1."""
         return {"obj_feat_c": self.feat_c[None].to(device), "obj_feat_f": self.feat_f[None].to(device),
