@@ -5,18 +5,30 @@ Subcommands: demo, render, make-benchmark, train, train-summary, build-template,
 it to ``SUBCOMMANDS``.  ``train`` and ``train-summary`` are registered by ``posematcher.train.cli``.
 Import heavy modules inside ``run`` so ``posematcher --help`` stays fast.
 
-Library errors (ValueError, TypeError, OSError such as a missing file, a missing optional package, EGL being
-unavailable) and usage errors print one line on stderr and exit with code 2, without a traceback.
+Errors (CONVENTIONS.md): bad input prints one line on stderr and exits with code 2, without a traceback; an
+internal error (a bug) keeps its traceback.  Bad input is a usage error (argparse), an :class:`InputError` (the
+CLI's own checks of flags and files) or another of posematcher's own exception types (a missing object package, a
+locked run directory), a ValueError / TypeError / OSError / ImportError raised by an explicit
+``raise`` of posematcher's own code (the library's argument and file checks name the argument and what was
+expected), a file-system error naming a file, and EGL being unavailable.  Any other exception -- one raised by an
+operation (``None + 1``) or inside a third-party library, an IndexError, a KeyError, ... -- propagates with its
+traceback.  ``posematcher --debug COMMAND ...`` (or ``COMMAND ... --debug``) shows the traceback of every error.
 """
 from __future__ import annotations
 
 import argparse
+import dis
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-__all__ = ["main", "build_parser", "SUBCOMMANDS"]
+__all__ = ["main", "build_parser", "SUBCOMMANDS", "InputError", "is_input_error"]
+
+
+class InputError(ValueError):
+    """Bad input found by the CLI's own checks of its flags and files: always reported as one line (exit 2)."""
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -129,7 +141,7 @@ def _network_flags(p) -> None:
 def _threads(args) -> None:
     if getattr(args, "threads", None) is not None:
         if args.threads < 1:
-            raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+            raise InputError(f"--threads: expected >= 1, got {args.threads}")
         import torch
 
         torch.set_num_threads(int(args.threads))
@@ -144,7 +156,7 @@ def _read_image(path: str):
         raise FileNotFoundError(f"image: no such file {path!r}")
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"image: {path!r} is not a readable image file")
+        raise InputError(f"image: {path!r} is not a readable image file")
     if img.dtype != np.uint8:
         img = np.clip(img / 256.0, 0, 255).astype(np.uint8)
     if img.ndim == 3 and img.shape[2] == 4:
@@ -152,7 +164,7 @@ def _read_image(path: str):
     if img.ndim == 3 and img.shape[2] == 3:
         img = np.ascontiguousarray(img[..., ::-1])
     if img.ndim != 3 and img.ndim != 2:
-        raise ValueError(f"image: {path!r} has an unsupported shape {list(img.shape)}")
+        raise InputError(f"image: {path!r} has an unsupported shape {list(img.shape)}")
     return img
 
 
@@ -161,26 +173,26 @@ def _read_K(args):
     import numpy as np
 
     if args.K is not None and args.camera is not None:
-        raise ValueError("--K, --camera: give one of them")
+        raise InputError("--K, --camera: give one of them")
     if args.K is not None:
         try:
             v = [float(x) for x in args.K.replace(" ", "").split(",")]
         except ValueError:
-            raise ValueError(f"--K: expected fx,fy,cx,cy or 9 comma-separated numbers, got {args.K!r}") from None
+            raise InputError(f"--K: expected fx,fy,cx,cy or 9 comma-separated numbers, got {args.K!r}") from None
         if len(v) == 4:
             return np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
         if len(v) == 9:
             return np.array(v).reshape(3, 3)
-        raise ValueError(f"--K: expected fx,fy,cx,cy or 9 numbers, got {len(v)} numbers")
+        raise InputError(f"--K: expected fx,fy,cx,cy or 9 numbers, got {len(v)} numbers")
     if args.camera is None:
-        raise ValueError("--K or --camera: the query's intrinsics are needed")
+        raise InputError("--K or --camera: the query's intrinsics are needed")
     p = Path(args.camera)
     if not p.is_file():
         raise FileNotFoundError(f"--camera: no such file {args.camera!r}")
     try:
         d = json.loads(p.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"--camera: {args.camera!r} is not valid JSON ({exc})") from None
+        raise InputError(f"--camera: {args.camera!r} is not valid JSON ({exc})") from None
     try:
         if isinstance(d, dict) and "cam_K" in d:
             return np.asarray(d["cam_K"], np.float64).reshape(3, 3)
@@ -192,7 +204,7 @@ def _read_K(args):
             return np.asarray(d, np.float64).reshape(3, 3)
     except (TypeError, ValueError):
         pass
-    raise ValueError(f"--camera: {args.camera!r}: expected {{fx, fy, cx, cy}} (BOP camera.json), {{\"cam_K\": [9]}}, "
+    raise InputError(f"--camera: {args.camera!r}: expected {{fx, fy, cx, cy}} (BOP camera.json), {{\"cam_K\": [9]}}, "
                      f"{{\"K\": [[3x3]]}} or a 3x3 list")
 
 
@@ -479,10 +491,48 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = _Parser(prog="posematcher", description="PoseMatcher: one-shot 6D object pose estimation")
     ap.add_argument("--version", action="version", version=f"posematcher {__version__}")
+    ap.add_argument("--debug", action="store_true", default=False,
+                    help="show the traceback of every error (bad input included)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for add in SUBCOMMANDS:
         add(sub)
+    for name, p in sub.choices.items():
+        if name != "bench":                  # bench passes its arguments through
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                           help="show the traceback of every error (bad input included)")
     return ap
+
+
+_PKG_DIR = os.path.dirname(os.path.abspath(__file__))
+_FILE_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
+_INPUT_TYPES = (ValueError, TypeError, OSError, ImportError)
+
+
+def _raised_by_posematcher(exc: BaseException) -> bool:
+    """Whether ``exc`` comes from an explicit ``raise`` statement in posematcher's own code (an argument or file
+    check), not from an operation that failed (``None + 1``, a bad index) or from inside another library."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    code = tb.tb_frame.f_code
+    if not os.path.abspath(code.co_filename).startswith(_PKG_DIR + os.sep):
+        return False
+    return any(ins.offset == tb.tb_lasti and ins.opname == "RAISE_VARARGS" for ins in dis.get_instructions(code))
+
+
+def is_input_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is bad input (one line, exit 2) rather than an internal error (see the module docstring)."""
+    if isinstance(exc, InputError):
+        return True
+    if isinstance(exc, _INPUT_TYPES) and type(exc).__module__.split(".")[0] == "posematcher":
+        return True                          # posematcher's own input errors: MissingObjectSource, RunLockedError
+    if isinstance(exc, _FILE_ERRORS) and getattr(exc, "filename", None) is not None:
+        return True
+    if isinstance(exc, RuntimeError) and ("EGL" in str(exc) or "GL context" in str(exc)):
+        return True                          # no EGL / GL context: the machine's set-up, not a bug
+    return isinstance(exc, _INPUT_TYPES) and _raised_by_posematcher(exc)
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -495,8 +545,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     warnings.formatwarning = _one_line_warning      # notices (e.g. no shipped weights) as one line, no source
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["bench"] and argv[1:2] not in (["-h"], ["--help"]):
-        args = argparse.Namespace(command="bench", args=argv[1:], func=_run_bench)   # pass everything through
+    k = 1 if argv[:1] == ["--debug"] else 0
+    if argv[k:k + 1] == ["bench"] and argv[k + 1:k + 2] not in (["-h"], ["--help"]):
+        args = argparse.Namespace(command="bench", args=argv[k + 1:], func=_run_bench,   # pass everything through
+                                  debug=bool(k))
     else:
         args = ap.parse_args(argv)
     if getattr(args, "func", None) is None:
@@ -504,14 +556,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, TypeError, OSError, ImportError) as exc:
+    except Exception as exc:
+        if args.debug or not is_input_error(exc):
+            raise
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"posematcher {args.command}: error: {msg}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        if "EGL" not in str(exc) and "GL context" not in str(exc):
-            raise
-        print(f"posematcher {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"posematcher {args.command}: interrupted", file=sys.stderr)

@@ -186,3 +186,51 @@ class TestBenchAndTrain:
     def test_train_is_registered(self, capsys):
         sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
         assert "train" in sub.choices
+
+
+class TestErrorPolicy:
+    """Only bad input is a one-liner: an internal error (a bug) keeps its traceback; --debug shows every one."""
+
+    @staticmethod
+    def _package_function(src: str):
+        """A function compiled as if it were posematcher code (its frames point into the package)."""
+        ns: dict = {}
+        exec(compile(src, cli.__file__, "exec"), ns)
+        return ns["f"]
+
+    def _run_estimate_raising(self, monkeypatch, fn, argv_extra=()):
+        monkeypatch.setattr(cli, "_threads", lambda args: fn())
+        return cli.main([*argv_extra, "estimate", "--template", "t.safetensors", "--image", "i.png",
+                         "--K", "1,1,0,0"])
+
+    @pytest.mark.parametrize("src,exc", [
+        ("def f():\n    return None + 1\n", TypeError),                         # an operation of our code fails
+        ("def f():\n    import numpy as np\n    np.zeros(3).reshape(2, 2)\n", ValueError),   # inside numpy
+        ("def f():\n    return {}['x']\n", KeyError),
+    ])
+    def test_internal_errors_keep_the_traceback(self, monkeypatch, capsys, src, exc):
+        with pytest.raises(exc):
+            self._run_estimate_raising(monkeypatch, self._package_function(src))
+        assert capsys.readouterr().err == ""
+
+    def test_library_argument_checks_are_one_line(self, monkeypatch, capsys):
+        from posematcher.data.geometry import check_K
+
+        rc = self._run_estimate_raising(monkeypatch, lambda: check_K(np.eye(2)))
+        _one_line_error(rc, capsys.readouterr().err, "estimate", "K: expected")
+
+    def test_missing_file_from_open_is_one_line(self, monkeypatch, tmp_path, capsys):
+        rc = self._run_estimate_raising(monkeypatch, lambda: open(tmp_path / "nope.txt"))
+        _one_line_error(rc, capsys.readouterr().err, "estimate", "nope.txt")
+
+    @pytest.mark.parametrize("where", ["before", "after"])
+    def test_debug_shows_the_traceback_of_bad_input(self, tmp_path, query, where):
+        argv = ["estimate", "--template", str(tmp_path / "no.safetensors"), "--image", str(query[0]),
+                "--K", "500,500,160,120"]
+        with pytest.raises(ValueError, match="no such file"):
+            cli.main(["--debug", *argv] if where == "before" else [*argv, "--debug"])
+
+    def test_input_error_type(self):
+        assert issubclass(cli.InputError, ValueError)
+        with pytest.raises(cli.InputError, match="--K"):
+            cli._read_K(type("A", (), {"K": "1,2", "camera": None})())
