@@ -5,6 +5,7 @@ from ._core import HAS_CORE
 from .attention import io_attention, io_attention_ref, linear_attention, linear_attention_ref
 from .matching import Matches, dual_softmax_dense, dual_softmax_match, dual_softmax_match_ref, matches_from_dense
 from .metrics import ModelIndex, accuracy_curve, add, add_or_adds, adds
+from ._validate import is_non_finite_error
 from .prune import num_kept, topk_prune, topk_prune_ref
 
 __all__ = [
@@ -12,5 +13,5 @@ __all__ = [
     "linear_attention", "linear_attention_ref", "io_attention", "io_attention_ref",
     "Matches", "dual_softmax_match", "dual_softmax_match_ref", "dual_softmax_dense", "matches_from_dense",
     "topk_prune", "topk_prune_ref", "num_kept",
-    "add", "adds", "add_or_adds", "accuracy_curve", "ModelIndex",
+    "add", "adds", "add_or_adds", "accuracy_curve", "ModelIndex", "is_non_finite_error",
 ]

@@ -9,7 +9,16 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["check_tensor", "check_mask", "check_backend", "use_core", "BACKENDS"]
+__all__ = ["check_tensor", "check_mask", "check_backend", "use_core", "BACKENDS", "is_non_finite_error"]
+
+# The message of every op's check of floating inputs (csrc/common.h expect_finite, topk_prune's score check).
+_NON_FINITE = ("contains NaN",)
+
+
+def is_non_finite_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is an op's ValueError for NaN / Inf inputs (``"<arg>: contains NaN or Inf"``), which a
+    trainer treats as a non-finite step rather than a bug."""
+    return isinstance(exc, ValueError) and any(m in str(exc) for m in _NON_FINITE)
 
 BACKENDS = ("auto", "core", "torch")
 _FLOATS = (torch.float32, torch.float64)

@@ -37,6 +37,7 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from ..fileio import atomic_write, atomic_write_text
+from ..ops import is_non_finite_error
 from ..ops.cpu import resolve_precision
 from .checkpoint import (capture_rng, latest_checkpoint, list_checkpoints, load_checkpoint,
                          restore_rng, rng_from_json, rng_to_json, save_checkpoint)
@@ -183,6 +184,7 @@ class Trainer:
         self.train_seconds = 0.0
         self.samples_seen = 0
         self.skipped_steps = 0
+        self._loss_keys: tuple[str, ...] = ("loss",)   # the loss keys of the last completed step
         self.history: list[dict[str, float]] = []  # this process's logged rows of the current fit()
         self._stop_signal: int | None = None
         self._lock_fh = None
@@ -287,31 +289,56 @@ class Trainer:
 
     # ---- one step ------------------------------------------------------------------------------------------
     def train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
-        """Forward, loss, backward, clip, AdamW step and scheduler step on one batch; returns scalars."""
+        """Forward, loss, backward, clip, AdamW step and scheduler step on one batch; returns scalars.
+
+        A non-finite step -- the ops' ValueError for NaN / Inf inputs during the forward or the loss (the C++
+        kernels check their inputs), a non-finite loss, or a non-finite gradient norm -- makes no update: it is
+        counted in ``skipped_steps`` (the row's ``skipped`` is 1 and its losses NaN where the forward failed),
+        and the scheduler still steps.  The model's buffers (BatchNorm statistics, which a NaN forward poisons) are
+        restored as they were before the step.  Under DDP the ranks agree on skipping before the backward."""
         self.net.train()
         batch = _to_device(batch, self.device, self.cfg.channels_last)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast_dtype is not None):
-            pred = self.net(batch)
-        if self.autocast_dtype is not None:
-            pred = _to_float32(pred)
-        out = self.loss_fn(pred, batch)
-        losses = {"loss": out} if isinstance(out, torch.Tensor) else dict(out)
-        if "loss" not in losses or not isinstance(losses["loss"], torch.Tensor) or losses["loss"].numel() != 1:
-            raise TypeError("loss_fn: expected a scalar tensor or a dict with a scalar tensor 'loss'")
+        buffers = [(b, b.detach().clone()) for b in self.model.buffers()]
+        losses: dict[str, Any] | None = None
+        try:
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast_dtype is not None):
+                pred = self.net(batch)
+            if self.autocast_dtype is not None:
+                pred = _to_float32(pred)
+            out = self.loss_fn(pred, batch)
+        except ValueError as exc:
+            if not is_non_finite_error(exc):
+                raise
+        else:
+            losses = {"loss": out} if isinstance(out, torch.Tensor) else dict(out)
+            if "loss" not in losses or not isinstance(losses["loss"], torch.Tensor) or losses["loss"].numel() != 1:
+                raise TypeError("loss_fn: expected a scalar tensor or a dict with a scalar tensor 'loss'")
         lr = self.optimizer.param_groups[0]["lr"]
         self.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        clip = self.cfg.grad_clip if self.cfg.grad_clip > 0 else math.inf
-        gnorm = float(torch.nn.utils.clip_grad_norm_(params, clip))
-        skipped = not math.isfinite(gnorm)  # identical on every rank (gradients are all-reduced)
+        bad = losses is None or not bool(torch.isfinite(losses["loss"].detach()))
+        skipped = broadcast_flag(bad, self.dist)  # every rank takes the same branch (the backward all-reduces)
+        gnorm = float("nan")
+        if not skipped:
+            losses["loss"].backward()
+            params = [p for g in self.optimizer.param_groups for p in g["params"]]
+            clip = self.cfg.grad_clip if self.cfg.grad_clip > 0 else math.inf
+            gnorm = float(torch.nn.utils.clip_grad_norm_(params, clip))
+            skipped = not math.isfinite(gnorm)  # identical on every rank (gradients are all-reduced)
         if skipped:
             self.optimizer.zero_grad(set_to_none=True)
+            with torch.no_grad():
+                for b, saved in buffers:
+                    b.copy_(saved)
             self.skipped_steps += 1
         else:
             self.optimizer.step()
+        del buffers
         self.scheduler.step()
-        row = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
+        if losses is None:  # the same keys as a completed step (ranks all-reduce the logged values)
+            row = {k: float("nan") for k in self._loss_keys}
+        else:
+            row = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
+            self._loss_keys = tuple(row)
         row.update(lr=lr, grad_norm=gnorm, skipped=float(skipped))
         return row
 

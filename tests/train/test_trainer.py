@@ -134,6 +134,59 @@ class TestFit:
         assert [s[1] for s in seen] == [False, False, True, False, False, False]
         assert seen[2][0]["skipped"] == 1.0 and tr.skipped_steps == 1
 
+    @pytest.mark.parametrize("use_kernels", [True, False])
+    def test_nan_batch_is_skipped_on_both_paths(self, tmp_path, one_thread, use_kernels):
+        """A NaN image: the ops raise their non-finite-input ValueError in the forward (the C++ kernels' input
+        check; on the torch path the pruning's NaN-score check); the step makes no update (weights and BatchNorm
+        statistics unchanged), counts in skipped_steps, and training goes on."""
+        from posematcher.model import build_model
+        from posematcher.train import PoseMatcherLoss
+        from tests.factories import model_batch, tiny_model_config
+
+        samples = [{k: v[0] for k, v in model_batch(B=1, seed=i).items()} for i in range(6)]
+        samples[3]["image"][0, 5, 5] = float("nan")
+        torch.manual_seed(0)
+        model = build_model(tiny_model_config(), use_kernels=use_kernels)
+        errors, steps = [], []
+        forward = model.forward
+
+        def spy_forward(batch):
+            try:
+                return forward(batch)
+            except ValueError as exc:
+                errors.append(str(exc))
+                raise
+
+        model.forward = spy_forward
+        cfg = _cfg(tmp_path, model="cpu_small", epochs=1, batch_size=2, val_every=0, warmup=0.0)
+        tr = Trainer(cfg, model, samples, PoseMatcherLoss(), summary_every_s=-1)
+        step = tr.train_step
+
+        def spy_step(batch):
+            before = _params(tr)
+            row = step(batch)
+            nan_batch = bool(torch.isnan(batch["image"]).any())
+            steps.append((nan_batch, row, all(torch.equal(before[k], v) for k, v in _params(tr).items())))
+            return row
+
+        tr.train_step = spy_step
+        res = tr.fit()
+        assert res["finished"] and res["step"] == 3 and tr.skipped_steps == 1
+        assert sorted(s[0] for s in steps) == [False, False, True]
+        for nan_batch, row, unchanged in steps:
+            assert unchanged == nan_batch and row["skipped"] == float(nan_batch)
+            assert math.isfinite(row["loss"]) != nan_batch
+        assert len(errors) == 1 and "contains NaN" in errors[0]
+        rows = read_csv(tmp_path / "log.csv")
+        assert [int(r["skipped"]) for r in rows] == [int(s[0]) for s in steps]
+
+    def test_other_value_errors_still_raise(self, tmp_path, one_thread):
+        def loss(pred, batch):
+            raise ValueError("pred: a bug, not a NaN")
+
+        with pytest.raises(ValueError, match="a bug"):
+            _trainer(_cfg(tmp_path, epochs=1), loss=loss).fit()
+
     def test_bf16_and_max_steps(self, tmp_path, one_thread):
         tr = _trainer(_cfg(tmp_path, precision="bf16", max_steps=7, channels_last=True))
         res = tr.fit()
