@@ -4,10 +4,12 @@ import pytest
 import torch
 
 from posematcher import ops
+from posematcher.grid import cell_centres
 from posematcher.model import (CoarseMatcher, FineMatcher, IOLayer, OnePoseLayer, PositionEncoding3D,
                                PositionEncodingSine2D, ResNetFPN)
-from posematcher.model._utils import (cell_centers, run_fp32, sample_points, sample_windows,
+from posematcher.model._utils import (run_fp32, sample_points, sample_windows,
                                       spatial_expectation)
+from tests.tolerance import assert_close_scaled
 
 
 class TestResNetFPN:
@@ -40,7 +42,8 @@ class TestResNetFPN:
             a = net(x)
             net = net.to(memory_format=torch.channels_last)
             b = net(x.contiguous(memory_format=torch.channels_last))
-        torch.testing.assert_close(a[0], b[0], atol=1e-5, rtol=1e-5)
+        assert_close_scaled(a[0], b[0])
+        assert_close_scaled(a[1], b[1])
 
 
 def _loftr_pe(d_model, max_shape):
@@ -224,7 +227,7 @@ class TestCoarseMatcher:
 class TestSampling:
     def test_cell_centres_exact(self):
         fmap = torch.randn(2, 5, 4, 6)  # stride 8 of a 32 x 48 image
-        c = cell_centers(4, 6, 8)
+        c = cell_centres(4, 6, 8)
         s = sample_points(fmap, c[None].expand(2, -1, -1), (32, 48))
         torch.testing.assert_close(s, fmap.flatten(2).transpose(1, 2))
 

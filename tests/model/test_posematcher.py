@@ -4,10 +4,11 @@ import pytest
 import torch
 
 from posematcher.model import PoseMatcher, PoseMatcherConfig, build_model
-from posematcher.model._utils import cell_centers
+from posematcher.grid import cell_centres
 from posematcher.ops import num_kept
 from posematcher.train import PoseMatcherLoss
 from tests.factories import model_batch, tiny_model_config
+from tests.tolerance import assert_close_scaled
 
 
 def tiny(**parts) -> PoseMatcher:
@@ -61,7 +62,7 @@ class TestShapes:
         assert torch.equal(out["match_idx_o"], out["kept_idx"][b, out["match_idx_kept"]])
         assert torch.equal(out["match_pts3d"], out["obj_pts3d"][b, out["match_idx_o"]])
         assert out["obj_mask"][b, out["match_idx_o"]].all()
-        torch.testing.assert_close(out["match_kpts2d_c"], cell_centers(8, 8, 8)[out["match_idx_i"]])
+        torch.testing.assert_close(out["match_kpts2d_c"], cell_centres(8, 8, 8)[out["match_idx_i"]])
         assert (out["match_kpts2d"] - out["match_kpts2d_c"]).abs().max() <= 4.0 + 1e-4
 
     def test_dense_training_keys(self):
@@ -82,7 +83,7 @@ class TestShapes:
             a = model(batch)
             b = model(precomputed(model, batch))
         for k, v in tensors_of(a).items():
-            torch.testing.assert_close(b[k], v, atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(b[k], v, msg=k)
 
     def test_onepose_layers(self):
         model = tiny(transformer={"layer_type": "onepose"}).eval()
@@ -122,10 +123,20 @@ class TestPruning:
         out = tiny()(batch)
         for b in range(2):
             assert gt[b] <= set(out["kept_idx"][b].tolist())
-        # and not forced when the option is off
-        model = tiny(transformer={"prune_keep_gt": False})
-        out_off = model(batch)
-        assert out_off["kept_idx"].shape == (2, 16)
+
+    def test_gt_points_not_forced_when_the_option_is_off(self):
+        """prune_keep_gt=False: the GT matches change nothing in the pruning (the same points are kept as for
+        the batch without them), and here that drops some GT points that the option would keep."""
+        batch = model_batch(B=2)
+        gt = [set(g[g >= 0].tolist()) for g in batch["gt_match"]]
+        no_gt = {k: v for k, v in batch.items() if k != "gt_match"}
+        model = tiny(transformer={"prune_keep_gt": False})   # training mode, as the forced pruning needs
+        with torch.no_grad():
+            off, plain = model(batch), model(no_gt)
+        assert torch.equal(off["kept_idx"], plain["kept_idx"])
+        for a, b in zip(off["prune_idx"], plain["prune_idx"]):
+            assert torch.equal(a, b)
+        assert any(not gt[b] <= set(off["kept_idx"][b].tolist()) for b in range(2))
 
     def test_score_is_confidence_column_sum(self):
         """At the last layer obj_score is the column sum of the dense P."""
@@ -277,14 +288,14 @@ class TestSyntheticCorrespondence:
         matcher recovers the cells (the >= 95% bar on discriminative features is in test_modules)."""
         model = tiny().eval()
         img = torch.rand(1, 3, 64, 64)
-        centers = cell_centers(8, 8, 8)[None]
+        centers = cell_centres(8, 8, 8)[None]
         with torch.no_grad():
             fc, ff = model.backbone(img)
             t = model.extract_template_features(img, centers)
         torch.testing.assert_close(t["feat_c"], fc.flatten(2).transpose(1, 2), atol=1e-6, rtol=0)
         fine_at_centres = torch.nn.functional.interpolate(ff, scale_factor=0.25, mode="bilinear",
                                                           align_corners=False)  # fine cells 4j+1.5 = pixel 8j+3.5
-        torch.testing.assert_close(t["feat_f"], fine_at_centres.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-5)
+        assert_close_scaled(t["feat_f"], fine_at_centres.flatten(2).transpose(1, 2))
         m = model.coarse_matcher(t["feat_c"], t["feat_c"], dense=False)["matches"]
         assert torch.equal(m.idx_i, m.idx_o)  # only ever the true cell
 
@@ -377,10 +388,10 @@ class TestRefine:
                                  pred["obj_feat_f"].gather(1, sel[..., None].expand(-1, -1, cf)), msk)
         for k in ("center", "valid", "expec", "kpts"):
             assert r["ref_" + k].shape == full[k].shape
-            torch.testing.assert_close(r["ref_" + k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(r["ref_" + k], full[k], msg=k)
             assert not r["ref_" + k][~msk].any(), k
         for k in ("map", "dT", "dz", "zoom_logits"):
-            torch.testing.assert_close(r["ref_" + k] if k == "map" else r[k], full[k], atol=1e-5, rtol=1e-5, msg=k)
+            assert_close_scaled(r["ref_" + k] if k == "map" else r[k], full[k], msg=k)
 
     def test_gt_padding_in_training(self):
         model = tiny()
@@ -438,8 +449,8 @@ class TestObjectCache:
             layer = model.layers[0]
             a_i, a_o = layer(x_i, x_o, None, mask)
             b_i, b_o = layer.forward_prepared(x_i, layer.prepare_object(x_o, mask))
-        torch.testing.assert_close(b_i, a_i, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(b_o[mask], a_o[mask], atol=1e-5, rtol=1e-5)
+        assert_close_scaled(b_i, a_i)
+        assert_close_scaled(b_o[mask], a_o[mask])
 
     def test_kernel_and_torch_caches_agree(self):
         a = tiny().eval()
