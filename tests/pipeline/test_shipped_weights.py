@@ -1,0 +1,43 @@
+"""The shipped weights through the default path: ``evaluate`` / ``PoseEstimator`` with no weights argument and no
+settings load ``posematcher/weights/cpu_small.safetensors`` with the inference settings recorded in it, and
+estimate poses of a small fixed rendered object (a procedurally textured box at random rolls, never trained on)
+far better than random weights.  A broken weights file, settings drift or a silent fallback to random weights
+fails here."""
+from __future__ import annotations
+
+import pytest
+
+from posematcher.pose import weights as W
+
+# ADD(-S)@0.1d on the 8 queries below: the shipped weights measured 0.75 (6 of 8) when this floor was set; random
+# weights get 0 (no match reaches the threshold) -- the floor sits between, with room for BLAS/CPU differences.
+FLOOR = 0.375
+
+
+@pytest.fixture(scope="module")
+def box_bench(tmp_path_factory, gl):
+    from posematcher.eval.synthetic import make_synthetic_benchmark, textured_box
+
+    out = tmp_path_factory.mktemp("box_bench")
+    make_synthetic_benchmark([textured_box()], out, n_refs=40, n_queries=8, size=(320, 240), seed=3)
+    return out
+
+
+def test_shipped_weights_are_the_default_and_carry_their_settings():
+    assert W.DEFAULT_WEIGHTS.is_file(), "the shipped weights file is missing"
+    model, wid = W.load_model(None)
+    s = W.inference_settings(model)
+    assert model.inference, "the shipped weights record no inference settings"
+    assert set(model.inference) <= set(W.INFERENCE_DEFAULTS)
+    assert len(s["rotations"]) > 1 and s["refine"] in ("none", "3d", "2d")
+    assert wid.startswith("sha256:")
+
+
+def test_shipped_weights_estimate_poses(box_bench, tmp_path):
+    from posematcher.eval import EvalConfig, evaluate
+
+    shipped = evaluate(box_bench, tmp_path / "shipped", EvalConfig(), progress=False)
+    assert shipped["n_queries"] == 8
+    assert shipped["mean"]["add_s_01d"] >= FLOOR, shipped["mean"]
+    rnd = evaluate(box_bench, tmp_path / "random", EvalConfig(weights="random", max_queries=4), progress=False)
+    assert rnd["mean"]["add_s_01d"] < FLOOR
