@@ -24,6 +24,7 @@ Example:
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from dataclasses import dataclass
@@ -299,6 +300,7 @@ class BopDataset:
                                 if p.is_dir() and re.fullmatch(r"\d+", p.name))
         self._cache: dict[tuple[int, str], dict] = {}
         self._models_info: dict[int, dict] | None = None
+        self._annotations_id: str | None = None
 
     # ------------------------------------------------------------------ annotations
     def _scene_json(self, scene_id: int, name: str) -> dict:
@@ -316,6 +318,21 @@ class BopDataset:
 
     def scene_gt_info(self, scene_id: int) -> dict[int, list]:
         return self._scene_json(scene_id, "scene_gt_info")
+
+    def annotations_id(self) -> str:
+        """A content id of the split's annotations: ``sha256:<16 hex>`` over every scene's ``scene_camera.json``,
+        ``scene_gt.json`` and ``scene_gt_info.json`` (names relative to the split and bytes; computed once).
+        Two splits with different poses, cameras or visible masks get different ids."""
+        if self._annotations_id is None:
+            h = hashlib.sha256()
+            for sid in self.scene_ids:
+                for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"):
+                    p = self.split_dir / f"{sid:06d}" / name
+                    if p.is_file():
+                        h.update(f"{sid:06d}/{name}\0".encode())
+                        h.update(p.read_bytes())
+            self._annotations_id = f"sha256:{h.hexdigest()[:16]}"
+        return self._annotations_id
 
     def image_ids(self, scene_id: int) -> list[int]:
         return sorted(self.scene_camera(scene_id))

@@ -9,7 +9,9 @@ else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.me
 * ``summary.json`` (fixed schema, :func:`~posematcher.eval.metrics.validate_summary`), ``results.md`` and
   ``results.csv`` (per object + mean), ``queries.csv`` (per query), ``curves.csv``, ``accuracy_curves.png``,
   ``rates.png``, ``<method>_<dataset>-<split>.csv`` (BOP results), ``run.json`` (the settings),
-  ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by later runs with the same settings),
+  ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by a later run only when everything it depends on
+  is the same: dataset root, reference split and its annotations, view ids, weights, points, sampling, crop size
+  and pad, seed; else rebuilt),
   and ``viz/`` PNGs with ``viz_dir``.
 
 Ablations (:class:`EvalConfig`): ``prune`` (percent pruned after each IO-Layer, 10-90; the paper: 50),
@@ -210,9 +212,23 @@ def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
     return max(cands, key=lambda d: _iou(d["bbox"], gt_box))["bbox"]
 
 
+def _template_key(views, cfg: EvalConfig, wid: str | None, crop_pad: float) -> dict:
+    """Everything a cached template depends on, as its metadata records it (:func:`posematcher.pose.build_template`):
+    the source of the views (dataset root, reference split, annotations id), which views, the weights, the point
+    budget and sampling, the crop and the seed.  The network architecture is checked apart (its backbone)."""
+    from ..pose import select_views_fps
+
+    return {"source": views.source, "view_ids": [int(views.view_ids[i])
+                                                 for i in select_views_fps(views.R, cfg.template_percent)],
+            "weights_id": wid, "max_points": cfg.template_points, "view_percent": float(cfg.template_percent),
+            "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed}
+
+
 def _template_ok(tpl, want: dict) -> bool:
+    """Whether ``tpl``'s metadata matches ``want`` (:func:`_template_key`) in every field; a missing field (an
+    older file) never matches."""
     m = tpl.meta
-    return all(m.get(k) == v for k, v in want.items())
+    return all(k in m and m[k] == v for k, v in want.items())
 
 
 def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
@@ -269,6 +285,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
         model, wid = load_model(cfg.weights, use_kernels=cfg.use_kernels, overrides=ov)
         log(f"network {model.config.name} ({wid}), kernels {'on' if cfg.use_kernels else 'off'}")
     cfg = cfg.resolved(model)
+    from ..pose.weights import inference_settings
+
+    crop_pad = float(inference_settings(model)["template_crop_pad"])
     tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
     records: list[dict] = []
     per_obj: dict[int, dict] = {}
@@ -300,8 +319,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 est = SiftEstimator(views, progress=progress and len(views) > 50, **kw)
                 n_pts = est.num_points
             else:
-                want = {"weights_id": wid, "max_points": cfg.template_points, "view_percent": cfg.template_percent,
-                        "sampling": cfg.sampling, "crop_size": cfg.template_crop, "seed": cfg.seed}
+                want = _template_key(views, cfg, wid, crop_pad)
                 tp = tdir / f"obj_{oid:06d}.safetensors"
                 tpl = None
                 if tp.is_file():
@@ -315,7 +333,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 if tpl is None:
                     tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
                                          sampling=cfg.sampling, view_percent=cfg.template_percent,
-                                         crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
+                                         crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
+                                         progress=progress)
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
                         "retrieval_views": cfg.retrieval_views, "precision": cfg.precision,

@@ -10,7 +10,10 @@ On disk: one safetensors file with ``feat_c [M, Cc]``, ``feat_f [M, Cf]``, ``pts
 ``kpts2d [M, 2]`` (pixels in the view's crop), ``view_idx [M]`` (int64), ``view_R [V, 3, 3]``, ``view_t [V, 3]``,
 ``view_K [V, 3, 3]`` (crop intrinsics), and the metadata JSON under the header key ``posematcher_template``
 (format version, object id / name / diameter / symmetry, the network config and :func:`weights_id`, sampling
-settings, source view ids).
+settings, source view ids, and ``source``: the dataset, split and annotations id the views came from, see
+:attr:`ReferenceViews.source`).  Metadata fields are only ever added within a format version: a reader treats a
+missing one as unknown (an older file without ``source`` matches no dataset), so the version changes only when
+the tensors or the meaning of a field change.
 
 Example:
     >>> views = ReferenceViews.from_bop("data/hope_bench", obj_id=1)                       # doctest: +SKIP
@@ -78,7 +81,7 @@ class Template:
 
     ``M`` points, ``V`` views; ``meta`` holds ``obj_id``, ``name``, ``diameter`` (mm or None), ``symmetric``,
     ``weights_id``, ``model_config`` (dict), ``crop_size``, ``crop_pad``, ``sampling``, ``max_points``,
-    ``view_percent``, ``view_ids`` and ``version``.
+    ``view_percent``, ``view_ids``, ``seed``, ``source`` (dict or None) and ``version``.
     """
     feat_c: torch.Tensor
     feat_f: torch.Tensor
@@ -321,7 +324,8 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         "symmetric": views.symmetric, "weights_id": weights_id, "model_config": model.config.to_dict(),
         "crop_size": S, "crop_pad": float(crop_pad), "sampling": sampling, "max_points": int(max_points),
         "view_percent": float(view_percent), "view_ids": [int(x) for x in sub.view_ids],
-        "n_views_available": len(views), "seed": int(seed), "seconds": round(time.perf_counter() - t0, 2),
+        "n_views_available": len(views), "seed": int(seed), "source": views.source,
+        "seconds": round(time.perf_counter() - t0, 2),
     }
     return Template(torch.cat(fc), torch.cat(ff), torch.cat(p3), torch.cat(k2), torch.cat(vi),
                     torch.from_numpy(np.stack(sub.R)).float(), torch.from_numpy(np.stack(sub.t)).float(),

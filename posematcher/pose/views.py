@@ -91,11 +91,13 @@ class ReferenceViews:
         loader: ``loader(i) -> View`` reads view ``i``.
         view_ids: an id per view (e.g. the BOP im_id).
         obj_id, diameter (mm), symmetric, name: the object's identity (stored in templates).
+        source: where the views come from, stored in templates (:meth:`from_bop`: ``{"dataset": resolved root,
+            "split", "annotations": BopDataset.annotations_id()}``; None: unknown, e.g. in-memory views).
     """
 
     def __init__(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, loader: Callable[[int], View],
                  view_ids: Sequence[int] | None = None, obj_id: int = 0, diameter: float | None = None,
-                 symmetric: bool = False, name: str = ""):
+                 symmetric: bool = False, name: str = "", source: dict | None = None):
         self.R = np.asarray(R, np.float64).reshape(-1, 3, 3)
         self.t = np.asarray(t, np.float64).reshape(-1, 3)
         self.K = np.asarray(K, np.float64).reshape(-1, 3, 3)
@@ -109,6 +111,9 @@ class ReferenceViews:
         self.diameter = None if diameter is None else float(diameter)
         self.symmetric = bool(symmetric)
         self.name = str(name)
+        if source is not None and not isinstance(source, dict):
+            raise TypeError(f"source: expected a dict or None, got {type(source).__name__}")
+        self.source = None if source is None else dict(source)
 
     def __len__(self) -> int:
         return len(self.R)
@@ -122,7 +127,8 @@ class ReferenceViews:
         """The views ``indices`` (in that order)."""
         idx = [int(i) for i in indices]
         return ReferenceViews(self.R[idx], self.t[idx], self.K[idx], lambda k: self._loader(idx[k]),
-                              [self.view_ids[i] for i in idx], self.obj_id, self.diameter, self.symmetric, self.name)
+                              [self.view_ids[i] for i in idx], self.obj_id, self.diameter, self.symmetric, self.name,
+                              self.source)
 
     @classmethod
     def from_list(cls, views: Sequence[View], **kw) -> "ReferenceViews":
@@ -160,7 +166,8 @@ class ReferenceViews:
 
         return cls(np.stack([x.R for x in inst]), np.stack([x.t for x in inst]), np.stack([x.K for x in inst]), load,
                    [x.scene_id * 1_000_000 + x.im_id for x in inst], int(obj_id), ds.diameter(obj_id),
-                   int(obj_id) in ds.symmetric_obj_ids, f"{ds.name}/obj_{int(obj_id):06d}")
+                   int(obj_id) in ds.symmetric_obj_ids, f"{ds.name}/obj_{int(obj_id):06d}",
+                   {"dataset": str(ds.root.resolve()), "split": ds.split, "annotations": ds.annotations_id()})
 
 
 def select_views_fps(R: np.ndarray, percent: float, start: int = 0) -> np.ndarray:

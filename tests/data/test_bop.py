@@ -242,6 +242,16 @@ class TestHandMadeFixture:
         with pytest.raises(ValueError, match="list"):
             load_detections(tmp_path / "bad2.json")
 
+    def test_annotations_id_follows_the_content(self, fixture_root):
+        a = BopDataset(fixture_root, "test").annotations_id()
+        assert a.startswith("sha256:") and len(a) == 7 + 16 and BopDataset(fixture_root, "test").annotations_id() == a
+        p = fixture_root / "test" / "000002" / "scene_gt.json"
+        p.write_text(SCENE_GT.replace("950.0", "951.0"))
+        b = BopDataset(fixture_root, "test").annotations_id()
+        assert b != a
+        p.write_text(SCENE_GT)
+        assert BopDataset(fixture_root, "test").annotations_id() == a
+
     def test_reader_errors(self, fixture_root, tmp_path):
         with pytest.raises(FileNotFoundError, match="no split 'val'"):
             BopDataset(fixture_root, "val")

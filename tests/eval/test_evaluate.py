@@ -79,6 +79,48 @@ class TestPoseMatcher:
         evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template_points=128), progress=False)
         assert Template.load(tmp_path / "templates" / "obj_000001.safetensors").num_points == 128
 
+    def test_template_cache_is_per_dataset(self, tiny_weights, tmp_path, gl):
+        """Two datasets whose object 1 differs (a 100 mm vs a 40 mm box), evaluated into one folder: the second
+        run must build its own template, never reuse the first one's (same settings, same file name)."""
+        from posematcher.data.procedural import textured_box
+        from posematcher.eval.synthetic import make_synthetic_benchmark
+        from posematcher.pose import Template
+
+        roots = {}
+        for name, dims in (("big", (100.0, 100.0, 100.0)), ("small", (40.0, 40.0, 40.0))):
+            roots[name] = tmp_path / name
+            make_synthetic_benchmark([textured_box(dims, seed=2)], roots[name], n_refs=6, n_queries=1,
+                                     size=(160, 120), seed=0)
+        out = tmp_path / "out"
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), max_queries=1, template_points=64,
+                         crop_size=64, template_crop=64, detections="gt")
+        tp = out / "templates" / "obj_000001.safetensors"
+        extent = {}
+        for name in ("big", "small", "big"):
+            evaluate(roots[name], out, cfg, progress=False)
+            tpl = Template.load(tp)
+            assert tpl.meta["source"]["dataset"] == str(roots[name].resolve())
+            assert tpl.meta["source"]["split"] == "train" and tpl.meta["source"]["annotations"].startswith("sha256:")
+            extent[name] = float(tpl.pts3d.abs().max())
+        # the points are those of the dataset's own object: a 100 mm box reaches 50 mm, a 40 mm box 20 mm
+        assert extent["big"] > 40.0 and extent["small"] < 21.0
+        # the same dataset and settings again: reused (the file is not rewritten)
+        mtime = tp.stat().st_mtime_ns
+        evaluate(roots["big"], out, cfg, progress=False)
+        assert tp.stat().st_mtime_ns == mtime
+
+    def test_template_key_names_every_dependency(self, tiny_bop):
+        from posematcher.eval.evaluate import _template_key
+        from posematcher.pose import ReferenceViews
+
+        views = ReferenceViews.from_bop(tiny_bop, 1, "train")
+        cfg = EvalConfig(method="sift", template_points=128, template_crop=64, template_percent=50)
+        k = _template_key(views, cfg, "sha256:abc", 1.2)
+        assert set(k) == {"source", "view_ids", "weights_id", "max_points", "view_percent", "sampling", "crop_size",
+                          "crop_pad", "seed"}
+        assert k["source"]["dataset"] == str(tiny_bop.resolve()) and len(k["view_ids"]) == 15
+        assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64
+
     def test_match_threshold_overrides_the_network(self, tiny_bop, tiny_weights, tmp_path):
         cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=1,
                          template_points=128, match_threshold=0.0, crop_size=64, template_crop=64)
