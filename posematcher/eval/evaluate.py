@@ -4,7 +4,8 @@ For each object: a template from the reference split (``--ref-split``, default `
 references, or a BOP dataset's training images) -- or the SIFT index for ``--method sift`` -- then every query
 of the evaluated split (``test_targets_bop19.json`` when present, else every annotated instance), cropped around
 its box (the dataset's detections when ``dataset_info.json`` names them or ``--detections FILE`` is given,
-else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.metrics`; outputs in ``out``:
+else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.metrics`, with the dataset's
+``models_eval/`` meshes and diameters when it has them (as bop_toolkit), else ``models/``; outputs in ``out``:
 
 * ``summary.json`` (fixed schema, :func:`~posematcher.eval.metrics.validate_summary`), ``results.md`` and
   ``results.csv`` (per object + mean), ``queries.csv`` (per query), ``curves.csv``, ``accuracy_curves.png``,
@@ -149,8 +150,22 @@ def parse_objects(spec: str | Sequence | None, ds) -> tuple[int, ...] | None:
     return tuple(dict.fromkeys(out))
 
 
+def _visib_fract(ds, sid: int, im: int, k: int) -> float:
+    """visib_fract of ground-truth instance ``k`` (1.0 where the split has no scene_gt_info, as
+    :meth:`~posematcher.data.bop.BopDataset.instances`)."""
+    if not (ds.split_dir / f"{sid:06d}" / "scene_gt_info.json").is_file():
+        return 1.0
+    info = ds.scene_gt_info(sid).get(im, [])
+    return float(info[k].get("visib_fract", 1.0)) if k < len(info) else 1.0
+
+
 def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
-    """(scene_id, im_id, obj_id, gt_idx) of the evaluated instances."""
+    """(scene_id, im_id, obj_id, gt_idx) of the evaluated instances.
+
+    With ``test_targets_bop19.json`` (a test split): for each target (scene, image, object, inst_count), the
+    ``inst_count`` ground-truth instances of that object in the image with the highest ``visib_fract`` (ties in
+    annotation order), as bop_toolkit's ``eval_calc_scores.py`` picks the valid GT poses (its default
+    ``visib_gt_min = -1``).  Else every annotated instance with visib_fract >= 0.1 and >= 64 visible pixels."""
     tpath = ds.root / "test_targets_bop19.json"
     out = []
     if tpath.is_file() and ds.split.startswith("test"):
@@ -159,13 +174,24 @@ def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
                 continue
             if tg["scene_id"] not in ds.scene_ids:
                 continue
-            gts = ds.gts(tg["scene_id"], tg["im_id"])
-            ks = [k for k, g in enumerate(gts) if g[0] == tg["obj_id"]][: int(tg.get("inst_count", 1))]
-            out += [(tg["scene_id"], tg["im_id"], tg["obj_id"], k) for k in ks]
+            sid, im = tg["scene_id"], tg["im_id"]
+            ks = [k for k, g in enumerate(ds.gts(sid, im)) if g[0] == tg["obj_id"]]
+            ks = sorted(ks, key=lambda k: -_visib_fract(ds, sid, im, k))[: int(tg.get("inst_count", 1))]
+            out += [(sid, im, tg["obj_id"], k) for k in sorted(ks)]
     else:
         out = [(x.scene_id, x.im_id, x.obj_id, x.gt_idx)
                for x in ds.instances(0.1, 64, None if obj_ids is None else sorted(obj_ids))]
     return out
+
+
+def _metrics_dataset(root: str | Path, split: str):
+    """The split read with the models the metrics use: ``models_eval/`` when the dataset has one (as bop_toolkit:
+    the evaluation meshes, their ``models_info.json`` diameters and symmetries), else ``models/``."""
+    from ..data.bop import BopDataset
+
+    root = Path(root)
+    models = "models_eval" if (root / "models_eval" / "models_info.json").is_file() else "models"
+    return BopDataset(root, split=split, models=models)
 
 
 def _detection_source(root: Path, cfg: EvalConfig) -> tuple[str, dict | None]:
@@ -250,6 +276,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     log = log or (lambda s: None)
     root = Path(bop_dir)
     ds = BopDataset(root, split=cfg.split)
+    mds = _metrics_dataset(root, cfg.split)      # diameters, symmetries and meshes of the metrics
     ref_ds = BopDataset(root, split=cfg.ref_split)
     obj_ids = parse_objects(cfg.objects, ds) if cfg.objects is not None else None
     queries = _queries(ds, None if obj_ids is None else set(obj_ids))
@@ -277,7 +304,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                      for k, v in json.loads(onames.read_text()).items()}
         except (json.JSONDecodeError, AttributeError):
             names = {}
-    sym_ids = set(ds.symmetric_obj_ids)
+    sym_ids = set(mds.symmetric_obj_ids)
     model = None
     wid = None
     ov = network_overrides(cfg)
@@ -299,9 +326,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     try:
         for oid in sorted(by_obj):
             qs = by_obj[oid]
-            diameter = ds.diameter(oid)
+            diameter = mds.diameter(oid)
             diameters[oid] = diameter
-            mdl = ds.load_model(oid)
+            mdl = mds.load_model(oid)
             index = ModelIndex(model_points_for_metrics(mdl.vertices),
                                backend="auto" if cfg.use_kernels else "torch")
             proj_pts = model_points_for_metrics(mdl.vertices, 5000)
@@ -395,7 +422,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     report.plot_rates(out, summary, names)
     report.write_bop_results(out / f"{cfg.method}_{ds.name}-{cfg.split}.csv", records)
     run = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
-           "dataset": str(root), "boxes": det_name, "weights_id": wid, "network_overrides": ov,
+           "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
            "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),
            "failure_reasons": _top_reasons(records)}

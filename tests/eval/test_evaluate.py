@@ -1,6 +1,7 @@
 """``posematcher evaluate`` end to end on a tiny rendered BOP benchmark (two textured boxes)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -74,8 +75,6 @@ class TestPoseMatcher:
         mtime = (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns
         evaluate(tiny_bop, tmp_path, cfg, progress=False)
         assert (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns == mtime
-        import dataclasses
-
         evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template_points=128), progress=False)
         assert Template.load(tmp_path / "templates" / "obj_000001.safetensors").num_points == 128
 
@@ -152,3 +151,79 @@ class TestErrors:
                        "--no-progress", *extra])
         err = capsys.readouterr().err
         assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err and msg in err, err
+
+
+# ---------------------------------------------------------------------------------------- real BOP datasets
+
+def _write_scene(root, split, sid, gts, infos):
+    """One image (im 0) of a hand-made BOP scene: ``gts`` = [obj_id], ``infos`` = [visib_fract] (JSONs only)."""
+    from posematcher.data.bop import write_json
+
+    d = root / split / f"{sid:06d}"
+    d.mkdir(parents=True)
+    write_json(d / "scene_camera.json", {"0": {"cam_K": [500.0, 0, 160, 0, 500.0, 120, 0, 0, 1], "depth_scale": 1.0}})
+    write_json(d / "scene_gt.json", {"0": [{"cam_R_m2c": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+                                            "cam_t_m2c": [0.0, 0.0, 500.0 + 10 * k], "obj_id": o}
+                                           for k, o in enumerate(gts)]})
+    write_json(d / "scene_gt_info.json", {"0": [{"bbox_visib": [10, 10, 50, 50], "px_count_visib": 1000,
+                                                 "visib_fract": v} for v in infos]})
+
+
+class TestBopTargets:
+    def test_inst_count_picks_the_most_visible_instances(self, tmp_path):
+        """bop_toolkit (eval_calc_scores.py, visib_gt_min = -1): the inst_count GT instances of the object with
+        the highest visib_fract are the valid ones, not the first ones in annotation order."""
+        from posematcher.data.bop import BopDataset, write_json
+        from posematcher.eval.evaluate import _queries
+
+        _write_scene(tmp_path, "test", 1, [1, 2, 1, 1, 2], [0.2, 0.3, 0.9, 0.5, 0.8])
+        write_json(tmp_path / "test_targets_bop19.json", [{"im_id": 0, "inst_count": 2, "obj_id": 1, "scene_id": 1},
+                                                          {"im_id": 0, "inst_count": 1, "obj_id": 2, "scene_id": 1}])
+        ds = BopDataset(tmp_path, "test")
+        assert _queries(ds, None) == [(1, 0, 1, 2), (1, 0, 1, 3), (1, 0, 2, 4)]
+        assert _queries(ds, {2}) == [(1, 0, 2, 4)]
+        # ties keep the annotation order; inst_count above the number of instances takes them all
+        _write_scene(tmp_path, "test", 2, [3, 3, 3], [0.5, 0.5, 0.4])
+        write_json(tmp_path / "test_targets_bop19.json", [{"im_id": 0, "inst_count": 1, "obj_id": 3, "scene_id": 2},
+                                                          {"im_id": 0, "inst_count": 5, "obj_id": 1, "scene_id": 1}])
+        ds = BopDataset(tmp_path, "test")
+        assert _queries(ds, None) == [(2, 0, 3, 0), (1, 0, 1, 0), (1, 0, 1, 2), (1, 0, 1, 3)]
+
+    def test_metrics_use_models_eval(self, tiny_bop, tmp_path):
+        """With models_eval/ (a 2x scaled mesh and another diameter there), the errors and the diameter are those
+        of the evaluation models; without it, those of models/."""
+        import shutil
+
+        from posematcher.data.bop import BopDataset, BopWriter
+
+        root = tmp_path / "ds"
+        shutil.copytree(tiny_bop, root)
+        cfg = EvalConfig(method="sift", objects=(1,), max_queries=1, detections="gt")
+
+        def run(out):
+            recs = []
+            evaluate(root, out, cfg, progress=False, on_query=recs.append)
+            return recs[0], json.loads((out / "run.json").read_text())
+
+        plain, run0 = run(tmp_path / "a")
+        ds = BopDataset(root, "test")
+        assert run0["metrics_models"] == "models" and plain["diameter"] == pytest.approx(ds.diameter(1))
+        obj = ds.load_model(1)
+        big = dataclasses.replace(obj, vertices=obj.vertices * 2.0)
+        BopWriter(root).write_models([big], [1], models_dir="models_eval")
+        info = json.loads((root / "models_eval" / "models_info.json").read_text())
+        info["1"]["diameter"] = 777.0
+        (root / "models_eval" / "models_info.json").write_text(json.dumps(info))
+        rec, run1 = run(tmp_path / "b")
+        assert run1["metrics_models"] == "models_eval" and rec["diameter"] == 777.0
+        assert rec["R"] is not None and np.allclose(rec["R"], plain["R"]) and np.allclose(rec["t"], plain["t"])
+        _, R_gt, t_gt = ds.gts(rec["scene_id"], rec["im_id"])[rec["gt_idx"]]
+
+        def add(vertices):
+            v = np.asarray(vertices, np.float64)
+            return float(np.linalg.norm(v @ (np.asarray(rec["R"]) - R_gt).T + (np.asarray(rec["t"]) - t_gt),
+                                        axis=1).mean())
+
+        assert rec["err_add"] == pytest.approx(add(obj.vertices * 2.0), rel=1e-4)
+        assert plain["err_add"] == pytest.approx(add(obj.vertices), rel=1e-4)
+        assert rec["err_add"] != pytest.approx(plain["err_add"], rel=1e-3)
