@@ -32,8 +32,9 @@ def compare(k: Matches, r: Matches) -> float:
 def _case(N: int, M: int) -> Case:
     def make():
         fi, fo = match_features(1, N, M, C, seed=0)
-        return (lambda: dual_softmax_match(fi, fo, 0.1, 0.2, backend="core"),
-                lambda: dual_softmax_match_ref(fi, fo, 0.1, 0.2))
+        # explicit settings (LoFTR scale, threshold 0.2): the ones bench/README.md's figures were measured with
+        return (lambda: dual_softmax_match(fi, fo, 0.1, 0.2, scale="sqrt_dim", backend="core"),
+                lambda: dual_softmax_match_ref(fi, fo, 0.1, 0.2, scale="sqrt_dim"))
 
     return Case(op="dual_softmax_match", name=f"{N}x{M}xC{C}", make=make, tol=1e-4, compare=compare, repeats=5,
                 extra={"N": N, "M": M, "C": C})

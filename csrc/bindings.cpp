@@ -718,8 +718,8 @@ PYBIND11_MODULE(_core, m) {
   // ==== end module defs: linear_attention ====
   // ==== module defs: dual_softmax_match ====
   m.def("dual_softmax_match", &pm_match_bind::dual_softmax_match_py, py::arg("feat_i"), py::arg("feat_o"),
-        py::arg("temperature") = 0.1, py::arg("threshold") = 0.2, py::arg("mask_i") = py::none(),
-        py::arg("mask_o") = py::none(), py::arg("scale") = "sqrt_dim", py::arg("num_threads") = 0,
+        py::arg("temperature") = 0.1, py::arg("threshold") = 0.1, py::arg("mask_i") = py::none(),
+        py::arg("mask_o") = py::none(), py::arg("scale") = "cosine", py::arg("num_threads") = 0,
         "Streaming dual-softmax matcher (csrc/dual_softmax.h): feat_i [B, N, C], feat_o [B, M, C] (float32 or\n"
         "float64 ndarrays), optional bool masks [B, N] / [B, M]. Returns (batch, idx_i, idx_o) int64 [K], conf [K]\n"
         "and obj_score [B, M] = sum_i P. Never forms the N x M matrix.");

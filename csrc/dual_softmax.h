@@ -47,8 +47,8 @@ enum class SimilarityScale { SqrtDim, Cosine };
 struct DualSoftmaxParams {
   int64_t B = 0, N = 0, M = 0, C = 0;
   double temperature = 0.1;
-  double threshold = 0.2;
-  SimilarityScale scale = SimilarityScale::SqrtDim;
+  double threshold = 0.1;                              // the defaults: the model's coarse matching
+  SimilarityScale scale = SimilarityScale::Cosine;     // (posematcher.model.config.CoarseConfig)
   int num_threads = 0;  // <= 0: the OpenMP default
 };
 

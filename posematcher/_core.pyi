@@ -99,10 +99,10 @@ def dual_softmax_match(
     feat_i: npt.NDArray[np.floating],  # [B, N, C]
     feat_o: npt.NDArray[np.floating],  # [B, M, C]
     temperature: float = 0.1,
-    threshold: float = 0.2,
+    threshold: float = 0.1,
     mask_i: npt.NDArray[np.bool_] | None = None,  # [B, N]
     mask_o: npt.NDArray[np.bool_] | None = None,  # [B, M]
-    scale: str = "sqrt_dim",  # or "cosine"
+    scale: str = "cosine",  # or "sqrt_dim"
     num_threads: int = 0,
 ) -> tuple[
     npt.NDArray[np.int64],  # batch [K]

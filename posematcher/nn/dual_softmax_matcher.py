@@ -21,8 +21,9 @@ class DualSoftmaxMatcher(nn.Module):
 
     Args:
         temperature: softmax temperature (> 0). Default: 0.1.
-        threshold: a match needs ``P >= threshold`` (in [0, 1]). Default: 0.2.
-        scale: ``"sqrt_dim"`` (LoFTR) or ``"cosine"``.
+        threshold: a match needs ``P >= threshold`` (in [0, 1]). Default: 0.1.
+        scale: ``"cosine"`` (default) or ``"sqrt_dim"`` (LoFTR).
+        The defaults are the model's coarse matching (:class:`posematcher.model.config.CoarseConfig`).
         dense: also return ``P``.
 
     Shapes:
@@ -39,7 +40,7 @@ class DualSoftmaxMatcher(nn.Module):
         torch.Size([1, 10, 10])
     """
 
-    def __init__(self, temperature: float = 0.1, threshold: float = 0.2, scale: str = "sqrt_dim",
+    def __init__(self, temperature: float = 0.1, threshold: float = 0.1, scale: str = "cosine",
                  dense: bool = False) -> None:
         super().__init__()
         _check(torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), temperature, threshold, None, None, scale)

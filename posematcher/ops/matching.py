@@ -4,6 +4,10 @@ S = <f_i, f_o> / C / temperature (``scale="sqrt_dim"``: both features divided by
 L2-normalised features / temperature (``scale="cosine"``).  P = softmax_o(S) * softmax_i(S).  A match (i, o) is
 a mutual argmax of P (ties: lowest index) with P >= threshold and both ends valid.  ``obj_score[b, o] =
 sum_i P[b, i, o]`` is the pruning score.  Masked entries have P = 0.
+
+Defaults (every op here, :class:`posematcher.nn.DualSoftmaxMatcher`, the ``_core`` binding): the model's coarse
+matching, :class:`posematcher.model.config.CoarseConfig` (the paper: temperature 0.1 on cosine similarity,
+threshold 0.1); ``tests/ops/test_dual_softmax.py`` checks that they agree.
 """
 from __future__ import annotations
 
@@ -67,7 +71,7 @@ def _check(feat_i, feat_o, temperature, threshold, mask_i, mask_o, scale):
 
 def dual_softmax_dense(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: float = 0.1,
                        mask_i: torch.Tensor | None = None, mask_o: torch.Tensor | None = None,
-                       scale: str = "sqrt_dim") -> torch.Tensor:
+                       scale: str = "cosine") -> torch.Tensor:
     """Dense confidence matrix ``P [B, N, M]`` (differentiable; for training losses). Masked entries are 0."""
     _check(feat_i, feat_o, temperature, 0.0, mask_i, mask_o, scale)
     sim = _similarity(feat_i, feat_o, temperature, scale)
@@ -84,7 +88,7 @@ def dual_softmax_dense(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: 
     return P
 
 
-def matches_from_dense(P: torch.Tensor, threshold: float = 0.2) -> Matches:
+def matches_from_dense(P: torch.Tensor, threshold: float = 0.1) -> Matches:
     """Mutual-argmax (ties: lowest index) matches with P >= threshold from a dense ``P [B, N, M]``."""
     B, N, M = P.shape
     P = P.detach()
@@ -100,31 +104,33 @@ def matches_from_dense(P: torch.Tensor, threshold: float = 0.2) -> Matches:
     return Matches(b, i, best_o[b, i], conf[b, i], P.sum(dim=1))
 
 
-def dual_softmax_match_ref(feat_i, feat_o, temperature=0.1, threshold=0.2, mask_i=None, mask_o=None,
-                           scale="sqrt_dim") -> Matches:
+def dual_softmax_match_ref(feat_i, feat_o, temperature=0.1, threshold=0.1, mask_i=None, mask_o=None,
+                           scale="cosine") -> Matches:
     """Pure-torch reference of :func:`dual_softmax_match` (materialises the dense P)."""
     with torch.no_grad():
         return matches_from_dense(dual_softmax_dense(feat_i, feat_o, temperature, mask_i, mask_o, scale), threshold)
 
 
-def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: float = 0.1, threshold: float = 0.2,
+def dual_softmax_match(feat_i: torch.Tensor, feat_o: torch.Tensor, temperature: float = 0.1, threshold: float = 0.1,
                        mask_i: torch.Tensor | None = None, mask_o: torch.Tensor | None = None,
-                       scale: str = "sqrt_dim", backend: str = "auto") -> Matches:
+                       scale: str = "cosine", backend: str = "auto") -> Matches:
     """Mutual-nearest-neighbour dual-softmax matches and the per-point pruning score, without gradients.
 
     The C++ kernel (csrc/dual_softmax.h) streams the similarity through a tiled GEMM and never materialises the
     ``N x M`` matrix (extra memory ``M * C + M * (80 + 64 * threads) + N / threshold`` values, ~25-30 MB for
     float32 4800 x 16384, C = 256); it uses
     ``torch.get_num_threads()`` threads and its result does not depend on the thread count.  It raises
-    ``ValueError`` when ``|S|`` could overflow the dtype (float32: ``max|f_i| * max|f_o| * max(1, 1/(C*temperature))
-    > 4e37``, i.e. features of ~1e18; the torch reference returns NaN there).  Differentiable training losses use
+    ``ValueError`` when ``|S|`` could overflow the dtype (``scale="sqrt_dim"``, float32: ``max|f_i| * max|f_o| *
+    max(1, 1/(C*temperature)) > 4e37``, i.e. features of ~1e18; the torch reference returns NaN there).  Differentiable training losses use
     :func:`dual_softmax_dense`.
 
     Args:
         feat_i: ``[B, N, C]`` image token features.  feat_o: ``[B, M, C]`` object point features.
-        temperature: > 0.  threshold: in [0, 1], a match needs ``P >= threshold`` (and ``P > 0``).
+        temperature: > 0 (default 0.1).  threshold: in [0, 1], a match needs ``P >= threshold`` (and ``P > 0``;
+            default 0.1).
         mask_i: ``[B, N]`` bool, True = valid.  mask_o: ``[B, M]`` bool.
-        scale: ``"sqrt_dim"`` (``S = <f_i, f_o> / C / temperature``) or ``"cosine"``.
+        scale: ``"cosine"`` (default: ``S = <f_i / |f_i|, f_o / |f_o|> / temperature``) or ``"sqrt_dim"``
+            (LoFTR: ``S = <f_i, f_o> / C / temperature``).
         backend: ``"auto"`` (streaming C++ kernel for CPU float32/float64 when built, else torch), ``"core"`` or
             ``"torch"`` (the dense reference, :func:`dual_softmax_match_ref`).
 

@@ -162,12 +162,13 @@ class TestDualSoftmaxExceptions:
 
     def test_overflow_bound(self):
         # |S| could overflow float32: a clear ValueError (the dense reference returns NaN there).
+        # (the unnormalised LoFTR similarity: cosine similarities are bounded by 1 / temperature)
         fi = torch.full((1, 3, 4), 1e19)
         with pytest.raises(ValueError, match="overflow"):
-            dual_softmax_match(fi, fi, backend="core")
-        assert torch.isnan(dual_softmax_dense(fi, fi)).all()
+            dual_softmax_match(fi, fi, scale="sqrt_dim", backend="core")
+        assert torch.isnan(dual_softmax_dense(fi, fi, scale="sqrt_dim")).all()
         # float64 has the range for it
-        m = dual_softmax_match(fi.double(), fi.double(), threshold=0.0, backend="core")
+        m = dual_softmax_match(fi.double(), fi.double(), threshold=0.0, scale="sqrt_dim", backend="core")
         assert torch.isfinite(m.obj_score).all()
 
     def test_binding_errors_name_the_argument(self):
@@ -264,12 +265,12 @@ class TestDualSoftmaxTies:
 
     @pytest.mark.parametrize("threshold", [0.0, 0.2])
     def test_large_magnitude_conf_consistent(self, threshold):
-        # Found by hypothesis: S ~ 1.8e7 (float32 ulp 2).  The small-threshold path recomputes S and must get the
+        # Found by hypothesis: S ~ 1.8e7 (float32 ulp 2; the unnormalised sqrt_dim similarity).  The small-threshold path recomputes S and must get the
         # same bits as the first pass, or the confidence is off by exp(ulps) (it was 54.6 = e^4).
         fi = torch.zeros(1, 4, 4)
         fi[0, 1, :2] = torch.tensor([1941.5938, 1737.5])
         fo = torch.full((1, 1, 4), 1941.75)
-        m = dual_softmax_match(fi, fo, threshold=threshold, backend="core")
+        m = dual_softmax_match(fi, fo, threshold=threshold, scale="sqrt_dim", backend="core")
         assert _triples(m) == [(0, 1, 0)] and m.conf.tolist() == [1.0]
         assert m.obj_score.tolist() == [[1.0]]
 
@@ -469,3 +470,44 @@ class TestDualSoftmaxFuzz:
         f = np.eye(3, dtype=np.float32)[None] * 3
         b, i, o, conf, obj = _core.core.dual_softmax_match(f, f)
         assert list(i) == [0, 1, 2] == list(o)
+
+
+class TestDefaults:
+    """The ops', the nn module's and the C++ binding's defaults are the model's coarse matching (CoarseConfig)."""
+
+    def test_signatures_agree_with_the_model_config(self):
+        import inspect
+
+        from posematcher.model.coarse_matcher import CoarseMatcher
+        from posematcher.model.config import CoarseConfig
+        from posematcher.nn import DualSoftmaxMatcher
+
+        cfg = CoarseConfig()
+        want = {"temperature": cfg.temperature, "threshold": cfg.threshold, "scale": cfg.scale}
+        assert want == {"temperature": 0.1, "threshold": 0.1, "scale": "cosine"}     # the paper's
+        for fn in (dual_softmax_match, dual_softmax_match_ref, dual_softmax_dense, matches_from_dense,
+                   DualSoftmaxMatcher.__init__, CoarseMatcher.__init__):
+            params = inspect.signature(fn).parameters
+            got = {k: params[k].default for k in want if k in params}
+            assert got and got == {k: want[k] for k in got}, (fn.__qualname__, got)
+        m = DualSoftmaxMatcher()
+        assert (m.temperature, m.threshold, m.scale) == (cfg.temperature, cfg.threshold, cfg.scale)
+
+    def test_default_calls_match_the_explicit_config(self):
+        from posematcher.model.config import CoarseConfig
+
+        cfg = CoarseConfig()
+        fi, fo = match_features(1, 40, 60, 16, seed=5)
+        fi = fi * torch.linspace(0.2, 3.0, 40)[None, :, None]      # cosine and sqrt_dim differ on these
+        kw = {"temperature": cfg.temperature, "threshold": cfg.threshold, "scale": cfg.scale}
+        for backend in ("torch", "core") if _core.HAS_CORE else ("torch",):
+            a, b = dual_softmax_match(fi, fo, backend=backend), dual_softmax_match(fi, fo, backend=backend, **kw)
+            assert _triples(a) == _triples(b) and len(_triples(a)) > 0 and torch.equal(a.obj_score, b.obj_score)
+        torch.testing.assert_close(dual_softmax_dense(fi, fo), dual_softmax_dense(fi, fo, cfg.temperature,
+                                                                                  scale=cfg.scale))
+        assert not torch.allclose(dual_softmax_dense(fi, fo), dual_softmax_dense(fi, fo, scale="sqrt_dim"))
+        if _core.HAS_CORE:      # the raw binding's own defaults
+            x, y = fi.numpy(), fo.numpy()
+            raw = _core.core.dual_softmax_match(x, y)
+            exp = _core.core.dual_softmax_match(x, y, cfg.temperature, cfg.threshold, None, None, cfg.scale)
+            assert all(np.array_equal(u, v) for u, v in zip(raw, exp))
