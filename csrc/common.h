@@ -95,7 +95,7 @@ inline void expect_contiguous(const py::array& a, const char* name) {
 template <typename T>
 inline void expect_finite(const py::array& a, const char* name) {
   // Exponent bits all set <=> Inf or NaN.  An integer OR-reduction over the bit patterns vectorises (a loop of
-  // std::isfinite does not: it ran at ~2 ns an element, ~20 ms of checks per pose estimate); same verdict.
+  // std::isfinite does not); same verdict as std::isfinite on every element.
   using U = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
   constexpr U kExp = sizeof(T) == 4 ? U(0x7f800000u) : U(0x7ff0000000000000ull);
   const T* p = static_cast<const T*>(a.data());

@@ -25,8 +25,8 @@
 // so |S| up to the overflow bound below stays finite (no exp overflows); conf is softmax_row * softmax_col as the
 // reference computes it (underflows to 0 where the reference's does).
 // Extra memory (values): M * C (fo packed once per batch for the GEMM) + M * (5 * 16 + 64 * threads) (column
-// accumulators of 16 chunks, a 64-row stripe per thread) + N / threshold (candidates): independent of N * M;
-// ~25-30 MB for float32 N = 4800, M = 16384, C = 256 at 1-2 threads (measured peak RSS).
+// accumulators of 16 chunks, a 64-row stripe per thread) + N / threshold (candidates): independent of N * M
+// (measured peak memory: bench/README.md, bench/bm_dual_softmax.py).
 //
 // Determinism: stripes and chunks depend on N, M and the masks only, never on num_threads, so the results are
 // bit-identical for any thread count; argmax ties go to the lowest index.

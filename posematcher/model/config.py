@@ -7,22 +7,15 @@ Configs are never mutated: derive a variant with :func:`dataclasses.replace` (ne
 
 They round-trip through JSON (:meth:`PoseMatcherConfig.to_json` / :meth:`PoseMatcherConfig.from_json`).
 
-Presets.  Parameter counts are exact (checked by ``tests/model/test_config.py``).  Forward times: eval mode,
-``torch.no_grad``, a 256x256 query crop against a precomputed 16384-point template (pruned 16384 -> 8192 -> 4096),
-``forward`` = backbone + IO-Layers + coarse matching, ``refine`` = 3D refinement of the top 512 matches;
-torch-reference ops (the C++ kernels were not built in this worktree), 2-core Xeon with AMX, torch 2.13 CPU,
-best of 5 (the machine was shared, load average 7-9, so these are upper bounds; rerun
-``python bench/run_all.py --only bm_model`` on a quiet machine):
+Presets.  Parameter counts are exact (checked by ``tests/model/test_config.py``); forward and training times
+are measured by ``bench/`` and recorded in ``bench/README.md`` (they depend on the machine, not on the config):
 
-========== ============ ======================================= ================================
-preset     parameters   forward + refine, 1 thread              dominated by
-========== ============ ======================================= ================================
-paper      11,582,166   5.9 s + 0.42 s (backbone ~1.6 s)        the dense dual softmax at 16k
-cpu_small   1,453,606   2.3 s + 0.10 s (backbone ~0.2 s)        the dense dual softmax at 16k
-========== ============ ======================================= ================================
-
-(with the torch references, 0.57 s of each forward is the one dense ``P [1024, 16384]`` of the first pruning;
-the streaming ``dual_softmax_match`` kernel removes it on the kernel path).
+========== ============
+preset     parameters
+========== ============
+paper      11,582,166
+cpu_small   1,453,606
+========== ============
 
 * ``paper``: the paper's numbers.  Backbone = LoFTR's ResNetFPN_8_2 (initial 128, blocks 128/196/256, coarse
   256 channels at 1/8, fine 128 at 1/2), RGB; 3 IO-Layers, 8 heads, pruning to 50% after each of the first two
@@ -30,10 +23,8 @@ the streaming ``dual_softmax_match`` kernel removes it on the kernel path).
   0.1; 3D refinement of the top 512 matches with a 5x5 fine window, zoom as the expectation over K = 100
   classes.  2D (LoFTR) fine refinement off: the paper's best model replaces it by 3D refinement (Table 2).
 * ``cpu_small``: sized to train on two CPU cores in hours at 192-256 px crops: backbone 32/32/64/96 (coarse 96,
-  fine 32), 3 IO-Layers with 4 heads, refiner CNN with 32 channels.  Training step (forward + losses + backward,
-  batch 4, 192x192, two templates of 2048 points, ``bench/model_train_throughput.py``, same loaded machine):
-  fp32 0.70 samples/s, CPU autocast bf16 + channels_last 1.06 samples/s (1 thread, best of 8; x1.5 - x1.9
-  over runs: the convolutions gain ~2.5x, the attention / dual softmax / losses stay float32).
+  fine 32), 3 IO-Layers with 4 heads, refiner CNN with 32 channels.  Under CPU autocast (bf16) only the
+  convolutions run in bf16; the attention, dual softmax and losses stay float32.
 """
 from __future__ import annotations
 
