@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     from posematcher.data.bop import BopDataset
     from posematcher.data.generate import BENCH_K, BENCH_SIZE
     from posematcher.data.objects import load_object, select
-    from posematcher.eval.synthetic import make_synthetic_benchmark
+    from posematcher.data.generate import make_benchmark
     from posematcher.train.build import split_objects
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,9 +41,9 @@ def main(argv=None) -> int:
     refs = select(a.objects)
     objs = [load_object(refs[i - 1]) for i in val_ids]
     print("validation objects:", ", ".join(f"{i}={o.name}" for i, o in zip(val_ids, objs)))
-    s = make_synthetic_benchmark(objs, a.out, n_refs=a.refs, n_queries=a.queries, size=BENCH_SIZE, K=BENCH_K,
-                                 ref_span_px=240.0, query_span_px=(80.0, 240.0), jitter=0.1, seed=2024,
-                                 obj_ids=val_ids, overwrite=True)
+    s = make_benchmark(objs, a.out, n_refs=a.refs, n_queries=a.queries, size=BENCH_SIZE, K=BENCH_K,
+                       ref_span_px=240.0, query_span_px=(80.0, 240.0), jitter=0.1, seed=2024, obj_ids=val_ids,
+                       overwrite=True)
     print(s)
     return 0
 

@@ -183,9 +183,10 @@ def plane_views(n: int = 6, H: int = 96, W: int = 128, seed: int = 0, depth_mm: 
 
 def textured_benchmark(out, n_refs: int = 30, n_queries: int = 6, size=(320, 240), seed: int = 1):
     """The tiny two-object BOP benchmark of the pipeline tests (needs EGL): two procedurally textured boxes,
-    queries spanning 150-200 px (easy for SIFT).  Returns the summary of ``make_synthetic_benchmark``."""
-    from posematcher.eval.synthetic import make_synthetic_benchmark, textured_box
+    queries spanning 150-200 px (easy for SIFT).  Returns the summary of ``make_benchmark``."""
+    from posematcher.data.generate import make_benchmark
+    from posematcher.data.procedural import textured_box
 
     objs = [textured_box(), textured_box((90.0, 70.0, 60.0), seed=3, name="procedural/box2")]
-    return make_synthetic_benchmark(objs, out, n_refs=n_refs, n_queries=n_queries, size=size,
+    return make_benchmark(objs, out, n_refs=n_refs, n_queries=n_queries, size=size,
                                     query_span_px=(150.0, 200.0), seed=seed)

@@ -7,7 +7,8 @@ Submodules are imported lazily (``from posematcher.data import Renderer`` import
 * :mod:`.render` -- ``Renderer`` (moderngl / EGL), ``Light``, ``random_light``, ``BackgroundSampler``
 * :mod:`.bop` -- ``BopWriter``, ``BopDataset``, ``load_detections``
 * :mod:`.three_view` -- view sets, the (query, T+, T-) sampler, ground truth, augmentations, ``ThreeViewDataset``
-* :mod:`.generate` -- ``render_training_set`` (``posematcher render``), ``make_hope_benchmark``
+* :mod:`.generate` -- ``render_training_set`` (``posematcher render``), ``make_benchmark`` (a one-shot benchmark
+  of any objects) and its HOPE preset ``make_hope_benchmark`` (``posematcher make-benchmark hope``)
 * :mod:`.geometry`, :mod:`.textures` -- camera/pose helpers, procedural textures
 * :mod:`.procedural` -- ``textured_box``, a procedurally textured object needing no optional package (the demo's)
 * :mod:`.pnp` -- ``solve_pnp`` (EPnP RANSAC + LM; the estimator's and validation's; ``posematcher.pose.pnp``)
@@ -24,7 +25,7 @@ _EXPORTS = {
     "BackgroundSampler": "render",
     "BopWriter": "bop", "BopDataset": "bop", "load_detections": "bop", "write_detections": "bop",
     "ThreeViewConfig": "three_view", "ThreeViewDataset": "three_view", "fibonacci_views": "three_view",
-    "render_training_set": "generate", "make_hope_benchmark": "generate", "textured_box": "procedural",
+    "render_training_set": "generate", "make_benchmark": "generate", "make_hope_benchmark": "generate", "textured_box": "procedural",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -109,6 +109,22 @@ class TestBenchmark:
         with pytest.raises(ValueError, match="not HOPE objects"):
             generate.make_hope_benchmark(tmp_path / "d", **{**kw, "objects": ["banana"]})
 
+    def test_one_generator_for_every_benchmark(self, tmp_path):
+        from posematcher.data.procedural import textured_box
+        from posematcher.eval import synthetic
+
+        assert synthetic.make_synthetic_benchmark is generate.make_benchmark      # the demo's name, re-exported
+        box = textured_box()
+        with pytest.raises(ValueError, match="obj_ids: expected 1 ids"):
+            generate.make_benchmark([box], tmp_path, obj_ids=[1, 2])
+        with pytest.raises(ValueError, match="names: expected 1 names"):
+            generate.make_benchmark([box], tmp_path, names=["a", "b"])
+        with pytest.raises(TypeError, match=r"objects\[0\]: expected an ObjectModel or ObjectRef"):
+            generate.make_benchmark(["box"], tmp_path)
+        with pytest.raises(ValueError, match="n_queries"):
+            generate.make_benchmark([box], tmp_path, n_queries=0)
+        assert not (tmp_path / "train").exists()                                # nothing written on bad input
+
     def test_untextured_scan_is_refused(self, gl, mesh_files, tmp_path, monkeypatch):
         self._fake_hope(mesh_files, monkeypatch)
         with pytest.raises(ValueError, match="texture did not load"):

@@ -81,15 +81,15 @@ class TestPoseMatcher:
     def test_template_cache_is_per_dataset(self, tiny_weights, tmp_path, gl):
         """Two datasets whose object 1 differs (a 100 mm vs a 40 mm box), evaluated into one folder: the second
         run must build its own template, never reuse the first one's (same settings, same file name)."""
+        from posematcher.data.generate import make_benchmark
         from posematcher.data.procedural import textured_box
-        from posematcher.eval.synthetic import make_synthetic_benchmark
         from posematcher.pose import Template
 
         roots = {}
         for name, dims in (("big", (100.0, 100.0, 100.0)), ("small", (40.0, 40.0, 40.0))):
             roots[name] = tmp_path / name
-            make_synthetic_benchmark([textured_box(dims, seed=2)], roots[name], n_refs=6, n_queries=1,
-                                     size=(160, 120), seed=0)
+            make_benchmark([textured_box(dims, seed=2)], roots[name], n_refs=6, n_queries=1, size=(160, 120),
+                           seed=0)
         out = tmp_path / "out"
         cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), max_queries=1, template_points=64,
                          crop_size=64, template_crop=64, detections="gt")
