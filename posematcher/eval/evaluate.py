@@ -4,12 +4,15 @@ For each object: a template from the reference split (``--ref-split``, default `
 references, or a BOP dataset's training images) -- or the SIFT index for ``--method sift`` -- then every query
 of the evaluated split (``test_targets_bop19.json`` when present, else every annotated instance), cropped around
 its box (the dataset's detections when ``dataset_info.json`` names them or ``--detections FILE`` is given,
-else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.metrics`; outputs in ``out``:
+else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.metrics`, with the dataset's
+``models_eval/`` meshes and diameters when it has them (as bop_toolkit), else ``models/``; outputs in ``out``:
 
 * ``summary.json`` (fixed schema, :func:`~posematcher.eval.metrics.validate_summary`), ``results.md`` and
   ``results.csv`` (per object + mean), ``queries.csv`` (per query), ``curves.csv``, ``accuracy_curves.png``,
   ``rates.png``, ``<method>_<dataset>-<split>.csv`` (BOP results), ``run.json`` (the settings),
-  ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by later runs with the same settings),
+  ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by a later run only when everything it depends on
+  is the same: dataset root, reference split and its annotations, view ids, weights, points, sampling, crop size
+  and pad, seed; else rebuilt),
   and ``viz/`` PNGs with ``viz_dir``.
 
 Ablations (:class:`EvalConfig`): ``prune`` (percent pruned after each IO-Layer, 10-90; the paper: 50),
@@ -147,8 +150,22 @@ def parse_objects(spec: str | Sequence | None, ds) -> tuple[int, ...] | None:
     return tuple(dict.fromkeys(out))
 
 
+def _visib_fract(ds, sid: int, im: int, k: int) -> float:
+    """visib_fract of ground-truth instance ``k`` (1.0 where the split has no scene_gt_info, as
+    :meth:`~posematcher.data.bop.BopDataset.instances`)."""
+    if not (ds.split_dir / f"{sid:06d}" / "scene_gt_info.json").is_file():
+        return 1.0
+    info = ds.scene_gt_info(sid).get(im, [])
+    return float(info[k].get("visib_fract", 1.0)) if k < len(info) else 1.0
+
+
 def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
-    """(scene_id, im_id, obj_id, gt_idx) of the evaluated instances."""
+    """(scene_id, im_id, obj_id, gt_idx) of the evaluated instances.
+
+    With ``test_targets_bop19.json`` (a test split): for each target (scene, image, object, inst_count), the
+    ``inst_count`` ground-truth instances of that object in the image with the highest ``visib_fract`` (ties in
+    annotation order), as bop_toolkit's ``eval_calc_scores.py`` picks the valid GT poses (its default
+    ``visib_gt_min = -1``).  Else every annotated instance with visib_fract >= 0.1 and >= 64 visible pixels."""
     tpath = ds.root / "test_targets_bop19.json"
     out = []
     if tpath.is_file() and ds.split.startswith("test"):
@@ -157,13 +174,24 @@ def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
                 continue
             if tg["scene_id"] not in ds.scene_ids:
                 continue
-            gts = ds.gts(tg["scene_id"], tg["im_id"])
-            ks = [k for k, g in enumerate(gts) if g[0] == tg["obj_id"]][: int(tg.get("inst_count", 1))]
-            out += [(tg["scene_id"], tg["im_id"], tg["obj_id"], k) for k in ks]
+            sid, im = tg["scene_id"], tg["im_id"]
+            ks = [k for k, g in enumerate(ds.gts(sid, im)) if g[0] == tg["obj_id"]]
+            ks = sorted(ks, key=lambda k: -_visib_fract(ds, sid, im, k))[: int(tg.get("inst_count", 1))]
+            out += [(sid, im, tg["obj_id"], k) for k in sorted(ks)]
     else:
         out = [(x.scene_id, x.im_id, x.obj_id, x.gt_idx)
                for x in ds.instances(0.1, 64, None if obj_ids is None else sorted(obj_ids))]
     return out
+
+
+def _metrics_dataset(root: str | Path, split: str):
+    """The split read with the models the metrics use: ``models_eval/`` when the dataset has one (as bop_toolkit:
+    the evaluation meshes, their ``models_info.json`` diameters and symmetries), else ``models/``."""
+    from ..data.bop import BopDataset
+
+    root = Path(root)
+    models = "models_eval" if (root / "models_eval" / "models_info.json").is_file() else "models"
+    return BopDataset(root, split=split, models=models)
 
 
 def _detection_source(root: Path, cfg: EvalConfig) -> tuple[str, dict | None]:
@@ -210,9 +238,23 @@ def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
     return max(cands, key=lambda d: _iou(d["bbox"], gt_box))["bbox"]
 
 
+def _template_key(views, cfg: EvalConfig, wid: str | None, crop_pad: float) -> dict:
+    """Everything a cached template depends on, as its metadata records it (:func:`posematcher.pose.build_template`):
+    the source of the views (dataset root, reference split, annotations id), which views, the weights, the point
+    budget and sampling, the crop and the seed.  The network architecture is checked apart (its backbone)."""
+    from ..pose import select_views_fps
+
+    return {"source": views.source, "view_ids": [int(views.view_ids[i])
+                                                 for i in select_views_fps(views.R, cfg.template_percent)],
+            "weights_id": wid, "max_points": cfg.template_points, "view_percent": float(cfg.template_percent),
+            "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed}
+
+
 def _template_ok(tpl, want: dict) -> bool:
+    """Whether ``tpl``'s metadata matches ``want`` (:func:`_template_key`) in every field; a missing field (an
+    older file) never matches."""
     m = tpl.meta
-    return all(m.get(k) == v for k, v in want.items())
+    return all(k in m and m[k] == v for k, v in want.items())
 
 
 def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
@@ -234,6 +276,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     log = log or (lambda s: None)
     root = Path(bop_dir)
     ds = BopDataset(root, split=cfg.split)
+    mds = _metrics_dataset(root, cfg.split)      # diameters, symmetries and meshes of the metrics
     ref_ds = BopDataset(root, split=cfg.ref_split)
     obj_ids = parse_objects(cfg.objects, ds) if cfg.objects is not None else None
     queries = _queries(ds, None if obj_ids is None else set(obj_ids))
@@ -261,7 +304,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                      for k, v in json.loads(onames.read_text()).items()}
         except (json.JSONDecodeError, AttributeError):
             names = {}
-    sym_ids = set(ds.symmetric_obj_ids)
+    sym_ids = set(mds.symmetric_obj_ids)
     model = None
     wid = None
     ov = network_overrides(cfg)
@@ -269,6 +312,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
         model, wid = load_model(cfg.weights, use_kernels=cfg.use_kernels, overrides=ov)
         log(f"network {model.config.name} ({wid}), kernels {'on' if cfg.use_kernels else 'off'}")
     cfg = cfg.resolved(model)
+    from ..pose.weights import inference_settings
+
+    crop_pad = float(inference_settings(model)["template_crop_pad"])
     tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
     records: list[dict] = []
     per_obj: dict[int, dict] = {}
@@ -280,9 +326,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     try:
         for oid in sorted(by_obj):
             qs = by_obj[oid]
-            diameter = ds.diameter(oid)
+            diameter = mds.diameter(oid)
             diameters[oid] = diameter
-            mdl = ds.load_model(oid)
+            mdl = mds.load_model(oid)
             index = ModelIndex(model_points_for_metrics(mdl.vertices),
                                backend="auto" if cfg.use_kernels else "torch")
             proj_pts = model_points_for_metrics(mdl.vertices, 5000)
@@ -300,8 +346,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 est = SiftEstimator(views, progress=progress and len(views) > 50, **kw)
                 n_pts = est.num_points
             else:
-                want = {"weights_id": wid, "max_points": cfg.template_points, "view_percent": cfg.template_percent,
-                        "sampling": cfg.sampling, "crop_size": cfg.template_crop, "seed": cfg.seed}
+                want = _template_key(views, cfg, wid, crop_pad)
                 tp = tdir / f"obj_{oid:06d}.safetensors"
                 tpl = None
                 if tp.is_file():
@@ -315,7 +360,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 if tpl is None:
                     tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
                                          sampling=cfg.sampling, view_percent=cfg.template_percent,
-                                         crop_size=cfg.template_crop, seed=cfg.seed, progress=progress)
+                                         crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
+                                         progress=progress)
                     tpl.save(tp)
                 ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
                         "retrieval_views": cfg.retrieval_views, "precision": cfg.precision,
@@ -376,7 +422,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     report.plot_rates(out, summary, names)
     report.write_bop_results(out / f"{cfg.method}_{ds.name}-{cfg.split}.csv", records)
     run = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
-           "dataset": str(root), "boxes": det_name, "weights_id": wid, "network_overrides": ov,
+           "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
            "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),
            "failure_reasons": _top_reasons(records)}
