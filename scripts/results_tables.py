@@ -6,7 +6,8 @@ Each published run is a folder ``docs/results/NAME/`` with the ``summary.json`` 
 both from an evaluate output folder).  ``docs/results/tables.json`` names each table: its runs (columns) and the
 rate shown.  In a Markdown file a table stands between ``<!-- results:TABLE -->`` and ``<!-- /results -->``.
 
-    python scripts/results_tables.py publish EVAL_DIR NAME      # copy a run's results into docs/results/NAME
+    python scripts/results_tables.py publish EVAL_DIR NAME [--max-queries N]   # a run's results -> docs/results/NAME
+                                                                # (N: its first N queries per object only)
     python scripts/results_tables.py write                      # regenerate every marked table in place
     python scripts/results_tables.py check                      # exit 1 if a table differs from its files
 """
@@ -69,11 +70,44 @@ def specs() -> dict:
     return json.loads((RESULTS / "tables.json").read_text())
 
 
-def publish(eval_dir: str, name: str) -> Path:
+def subset_summary(eval_dir: Path, n: int) -> dict:
+    """``summary.json`` of the first ``n`` queries of each object of an evaluate output (from its queries.csv,
+    in evaluation order), as ``evaluate --max-queries n`` would have written it."""
+    import csv
+    import math
+
+    sys.path.insert(0, str(ROOT))
+    from posematcher.eval.metrics import rates, summary_dict
+
+    by: dict[int, list[dict]] = {}
+    with open(eval_dir / "queries.csv", newline="") as fh:
+        for r in csv.DictReader(fh):
+            by.setdefault(int(r["obj_id"]), []).append(r)
+
+    def f(x):
+        v = math.inf if x in ("", "None") else float(x)
+        return math.inf if math.isnan(v) else v            # a query without a pose is an infinite error
+
+    from posematcher.data.bop import BopDataset
+
+    ds = BopDataset(json.loads((eval_dir / "run.json").read_text())["dataset"], split="test")
+    per, secs, cnt = {}, 0.0, 0
+    for oid, rs in by.items():
+        rs = rs[:n]
+        d = ds.diameter(oid)
+        per[oid] = {**rates([f(r["err_add"]) for r in rs], [f(r["err_proj"]) for r in rs],
+                            [f(r["err_rot"]) for r in rs], [f(r["err_trans"]) for r in rs], d), "n": len(rs)}
+        secs += sum(float(r["time"]) for r in rs)
+        cnt += len(rs)
+    return summary_dict(json.loads((eval_dir / "summary.json").read_text())["method"], per, secs / max(cnt, 1))
+
+
+def publish(eval_dir: str, name: str, max_queries: int | None = None) -> Path:
     src = Path(eval_dir)
     dst = RESULTS / name
     dst.mkdir(parents=True, exist_ok=True)
-    summary = json.loads((src / "summary.json").read_text())
+    summary = json.loads((src / "summary.json").read_text()) if max_queries is None else \
+        subset_summary(src, max_queries)
     run = json.loads((src / "run.json").read_text())
     objs = {}
     oj = Path(run["dataset"]) / "models" / "objects.json"
@@ -86,7 +120,8 @@ def publish(eval_dir: str, name: str) -> Path:
         cpu = "unknown"
     keep = {"config": run["config"], "dataset": Path(run["dataset"]).name, "boxes": run.get("boxes"),
             "weights_id": run.get("weights_id"), "network": run.get("network"), "object_names": objs, "cpu": cpu,
-            "n_failures": run.get("n_failures"), "failure_reasons": run.get("failure_reasons")}
+            "n_failures": run.get("n_failures"), "failure_reasons": run.get("failure_reasons"),
+            "first_queries_per_object": max_queries}
     for k in ("templates_dir", "viz_dir"):
         keep["config"].pop(k, None)
     if isinstance(keep["config"].get("weights"), str) and "/" in keep["config"]["weights"]:
@@ -102,7 +137,8 @@ def main(argv=None) -> int:
         print(__doc__, file=sys.stderr)
         return 2
     if argv[0] == "publish":
-        print(publish(argv[1], argv[2]))
+        n = int(argv[argv.index("--max-queries") + 1]) if "--max-queries" in argv else None
+        print(publish(argv[1], argv[2], n))
         return 0
     sp, bad = specs(), []
     for doc in DOCS:
