@@ -7,7 +7,9 @@ retrieval, match threshold) without looking at the HOPE test objects.
         --out data/val_bench [--queries 10] [--refs 200] [--seed 0] [--val-fraction 0.05]
 
 ``--objects`` must be the spec the training cache was rendered from (obj_id k = the k-th object of the spec) and
-``--seed`` / ``--val-fraction`` the run's (``posematcher.train.build.split_objects``).  Untextured meshes get the
+``--seed`` / ``--val-fraction`` the run's (``posematcher.train.build.split_objects``).  Without ``--train-data`` the
+obj_ids are the ones ``posematcher render --objects SPEC`` gives (the k-th object of the spec, those that load), so
+the validation objects are found without the training cache.  Untextured meshes get the
 library's procedural texture, so their look may differ from the training renders: these objects are unseen either
 way.
 """
@@ -29,16 +31,25 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--objects", required=True)
-    ap.add_argument("--train-data", required=True)
+    ap.add_argument("--train-data", default=None)
     ap.add_argument("--out", required=True)
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--refs", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-fraction", type=float, default=0.05)
     a = ap.parse_args(argv)
-    ids = BopDataset(a.train_data, split="train_pbr").obj_ids
-    _, val_ids = split_objects(ids, a.val_fraction, a.seed)
     refs = select(a.objects)
+    if a.train_data is not None:
+        ids = BopDataset(a.train_data, split="train_pbr").obj_ids
+    else:
+        ids = []
+        for k, ref in enumerate(refs):              # as data.generate.render_training_set numbers (and skips) them
+            try:
+                load_object(ref)
+            except (ValueError, FileNotFoundError):
+                continue
+            ids.append(k + 1)
+    _, val_ids = split_objects(ids, a.val_fraction, a.seed)
     objs = [load_object(refs[i - 1]) for i in val_ids]
     print("validation objects:", ", ".join(f"{i}={o.name}" for i, o in zip(val_ids, objs)))
     s = make_benchmark(objs, a.out, n_refs=a.refs, n_queries=a.queries, size=BENCH_SIZE, K=BENCH_K,
