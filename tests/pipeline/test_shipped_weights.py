@@ -9,9 +9,11 @@ import pytest
 
 from posematcher.pose import weights as W
 
-# ADD(-S)@0.1d on the 8 queries below: the shipped weights measured 0.75 (6 of 8) when this floor was set; random
-# weights get 0 (no match reaches the threshold) -- the floor sits between, with room for BLAS/CPU differences.
-FLOOR = 0.375
+# ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC (2026-12-17): the shipped weights with their
+# recorded settings 0.75 (6 of 8); the same weights with one rotation hypothesis (settings lost) 0.375; random
+# weights 0 (no match reaches the threshold).  The floor, 4 of 8, leaves two queries of room for BLAS/CPU
+# differences and still fails when the settings are dropped.
+FLOOR = 0.5
 
 
 @pytest.fixture(scope="module")
