@@ -346,8 +346,9 @@ def _angles(text: str) -> tuple[float, ...]:
 
 def _estimator_kw(args) -> dict:
     """The estimator settings given on the command line (the others come with the weights)."""
-    kw = {k: getattr(args, k) for k in ("retrieval_views", "rotations", "rotation_candidates", "refine", "crop_size")
-          if getattr(args, k) is not None}
+    from .pose.estimator import WEIGHTS_SETTINGS
+
+    kw = {k: getattr(args, k) for k in WEIGHTS_SETTINGS if getattr(args, k) is not None}
     kw["precision"] = args.precision
     return kw
 

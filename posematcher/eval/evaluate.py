@@ -81,11 +81,9 @@ class EvalConfig:
             raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
-        from ..pose.estimator import EstimatorConfig
+        from ..pose.estimator import WEIGHTS_SETTINGS, EstimatorConfig
 
-        given = {k: getattr(self, k) for k in ("retrieval_views", "rotations", "crop_size", "refine",
-                                               "rotation_candidates")
-                 if getattr(self, k) is not None}
+        given = {k: getattr(self, k) for k in WEIGHTS_SETTINGS if getattr(self, k) is not None}
         EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
@@ -103,11 +101,12 @@ class EvalConfig:
         (:func:`posematcher.pose.weights.inference_settings`; their fallbacks without a model)."""
         from ..pose.weights import inference_settings
 
+        from ..pose.estimator import WEIGHTS_SETTINGS
+
         rec = inference_settings(model)
-        ch = {k: rec[k] for k in ("template_points", "template_crop", "retrieval_views", "refine", "crop_size",
-                                  "rotation_candidates") if getattr(self, k) is None}
-        if self.rotations is None:
-            ch["rotations"] = tuple(float(a) for a in rec["rotations"])
+        ch = {k: rec[k] for k in ("template_points", "template_crop", *WEIGHTS_SETTINGS) if getattr(self, k) is None}
+        if "rotations" in ch:
+            ch["rotations"] = tuple(float(a) for a in ch["rotations"])
         return dataclasses.replace(self, **ch)
 
 
@@ -267,6 +266,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     from ..data.bop import BopDataset
     from ..ops import ModelIndex
     from ..pose import PoseEstimator, ReferenceViews, SiftEstimator, Template, build_template
+    from ..pose.estimator import WEIGHTS_SETTINGS
     from ..pose.weights import load_model
     from . import report
     from .metrics import model_points_for_metrics, pose_errors, rates, summary_dict
@@ -363,9 +363,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                                          crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
                                          progress=progress)
                     tpl.save(tp)
-                ecfg = {"crop_size": cfg.crop_size, "refine": cfg.refine, "seed": cfg.seed,
-                        "retrieval_views": cfg.retrieval_views, "precision": cfg.precision,
-                        "rotations": cfg.rotations, "rotation_candidates": cfg.rotation_candidates}
+                ecfg = {**{k: getattr(cfg, k) for k in WEIGHTS_SETTINGS}, "seed": cfg.seed,
+                        "precision": cfg.precision}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

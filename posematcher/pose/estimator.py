@@ -44,9 +44,13 @@ from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
 from .views import check_rgb
 
-__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "check_bbox", "zoom_crop"]
+__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "WEIGHTS_SETTINGS",
+           "check_bbox", "zoom_crop"]
 
 REFINE_MODES = ("3d", "2d", "none")
+# EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
+# expose (None there = the weights' setting).
+WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates")
 from ..ops.cpu import PRECISIONS, resolve_precision
 
 
