@@ -20,7 +20,7 @@ refine, total) are printed by running this file directly (``--precision fp32,bf1
 ``--shipped BOP_DIR`` times the shipped weights instead, with the estimator's default settings (those recorded
 with the weights, rotation hypotheses included) on real rendered queries of one object of a benchmark::
 
-    python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10
+    python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10 [--json FILE]
 """
 from __future__ import annotations
 
@@ -108,7 +108,7 @@ def _stages(points: int, threads: int, repeats: int, precisions: list[str]) -> N
                   flush=True)
 
 
-def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None) -> None:
+def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None) -> list[dict]:
     """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
     hypotheses included) on the first ``queries`` test queries of object ``obj_id`` of a BOP benchmark (e.g. the
     HOPE one-shot set); the template is built once (or loaded from ``templates``) outside the timing."""
@@ -131,6 +131,7 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
             tpl.save(tp)
     test = BopDataset(bop, split="test")
     insts = [i for i in test.instances() if i.obj_id == obj_id][:queries]
+    out = []
     for use in (True, False):
         model.use_kernels = use
         est = PoseEstimator(tpl, model=model, use_kernels=use)
@@ -143,6 +144,11 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
         print(f"| {'kernel' if use else 'torch'} | shipped | {threads} | {tpl.num_points} | {c.crop_size} | "
               f"{len(c.rotations)}/{c.rotation_candidates or len(c.rotations)} | {c.retrieval_views} | "
               + " | ".join(f"{med[k]:.1f}" for k in keys) + " |", flush=True)
+        out.append({"path": "kernel" if use else "torch", "weights_id": wid, "threads": threads,
+                    "points": tpl.num_points, "crop_size": c.crop_size, "rotations": list(c.rotations),
+                    "rotation_candidates": c.rotation_candidates, "retrieval_views": c.retrieval_views,
+                    "queries": len(rows), "median_ms": med})
+    return out
 
 
 if __name__ == "__main__":
@@ -159,12 +165,22 @@ if __name__ == "__main__":
     ap.add_argument("--obj-id", type=int, default=1)
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--templates", default=None, help="template cache folder (--shipped)")
+    ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
     a = ap.parse_args()
     if a.shipped:
         print("| path | weights | threads | points | crop | rotations/candidates | retrieval | crop ms | pass 1 | "
               "model | pnp | refine | total |\n|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
-        for t in (int(x) for x in a.threads.split(",")):
-            _shipped(a.shipped, a.obj_id, t, a.queries, a.templates)
+        rows = [r for t in (int(x) for x in a.threads.split(","))
+                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates)]
+        if a.json:
+            import json
+
+            from posematcher.ops.cpu import cpu_model_name
+
+            Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.json).write_text(json.dumps({"bench": "bm_pipeline --shipped", "cpu": cpu_model_name(),
+                                                "benchmark": Path(a.shipped).name, "obj_id": a.obj_id,
+                                                "rows": rows}, indent=1) + "\n")
         raise SystemExit(0)
     print("| path | precision | threads | points | crop | model | pnp | refine | total |\n"
           "|---|---|---:|---:|---:|---:|---:|---:|---:|")

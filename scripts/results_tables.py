@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -113,11 +112,10 @@ def publish(eval_dir: str, name: str, max_queries: int | None = None) -> Path:
     oj = Path(run["dataset"]) / "models" / "objects.json"
     if oj.is_file():
         objs = {k: (v.get("name", "") if isinstance(v, dict) else str(v)) for k, v in json.loads(oj.read_text()).items()}
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in subprocess.run(
-            ["lscpu"], capture_output=True, text=True).stdout.splitlines() if line.startswith("Model name"))
-    except (OSError, StopIteration):
-        cpu = "unknown"
+    sys.path.insert(0, str(ROOT))
+    from posematcher.ops.cpu import cpu_model_name
+
+    cpu = cpu_model_name()
     keep = {"config": run["config"], "dataset": Path(run["dataset"]).name, "boxes": run.get("boxes"),
             "weights_id": run.get("weights_id"), "network": run.get("network"), "object_names": objs, "cpu": cpu,
             "n_failures": run.get("n_failures"), "failure_reasons": run.get("failure_reasons"),

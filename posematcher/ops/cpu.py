@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-__all__ = ["PRECISIONS", "cpu_flags", "has_native_bf16", "resolve_precision"]
+__all__ = ["PRECISIONS", "cpu_flags", "cpu_model_name", "has_native_bf16", "resolve_precision"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -32,6 +32,20 @@ def cpu_flags() -> frozenset[str]:
         if line.startswith("flags"):
             return frozenset(line.split(":", 1)[1].split())
     return frozenset()
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_model_name() -> str:
+    """The CPU's model name as ``lscpu`` prints it (``/proc/cpuinfo``'s ``model name``; "unknown" without it),
+    for naming the machine that a benchmark or evaluation ran on."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    for line in text.splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip() or "unknown"
+    return "unknown"
 
 
 def has_native_bf16() -> bool:

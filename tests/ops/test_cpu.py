@@ -32,3 +32,17 @@ def test_trainer_and_estimator_resolve_auto(monkeypatch):
     monkeypatch.setattr(cpu, "cpu_flags", lambda: frozenset({"avx2"}))
     assert TrainConfig.preset("cpu_small").precision == "auto"
     assert EstimatorConfig(precision="auto").precision == "auto"
+
+
+def test_cpu_model_name_is_the_cpuinfo_model_name():
+    from pathlib import Path
+
+    from posematcher.ops.cpu import cpu_model_name
+
+    name = cpu_model_name()
+    assert isinstance(name, str) and name
+    p = Path("/proc/cpuinfo")
+    if p.is_file():
+        want = next((ln.split(":", 1)[1].strip() for ln in p.read_text().splitlines()
+                     if ln.startswith("model name")), "unknown") or "unknown"
+        assert name == want
