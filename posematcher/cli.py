@@ -325,6 +325,9 @@ def _estimator_flags(p) -> None:
     p.add_argument("--rotation-candidates", type=int, default=None, metavar="N",
                    help="with view retrieval: only the N rotation hypotheses whose first pass scores best go on to "
                         "the second pass and PnP (0 = all; default: the weights' setting)")
+    p.add_argument("--first-pass-points", type=int, default=None, metavar="N",
+                   help="with view retrieval: the first pass (which ranks the views and hypotheses) on N template "
+                        "points strided over the template (0 = all; default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
@@ -460,7 +463,7 @@ def _run_evaluate(args) -> int:
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
                      match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
                      precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
-                     rotation_candidates=args.rotation_candidates,
+                     rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
                      refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)

@@ -65,6 +65,7 @@ class EvalConfig:
     refine: str | None = None               # "3d" | "2d" | "none"
     rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
     rotation_candidates: int | None = None       # hypotheses past the first pass (EstimatorConfig; 0 = all)
+    first_pass_points: int | None = None         # template points of the first pass (EstimatorConfig; 0 = all)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None

@@ -50,7 +50,7 @@ __all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PR
 REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
-WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates")
+WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points")
 from ..ops.cpu import PRECISIONS, resolve_precision
 
 
@@ -123,6 +123,10 @@ class EstimatorConfig:
         rotation_candidates: with view retrieval and several rotations: ``n > 0`` runs the second pass, PnP and
             refinement only for the ``n`` hypotheses whose first pass scores best (the summed score of their
             ``retrieval_views`` best views); 0 (default) runs them for every hypothesis.
+        first_pass_points: with view retrieval: ``n > 0`` runs the first pass (which only ranks the reference
+            views, and the rotation hypotheses) on ``n`` template points evenly strided over the template's
+            order (every view keeps its share), with an object cache of its own; the second pass still matches
+            the retrieved views' full points.  0 (default) or ``n >=`` the template's points: the whole template.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -136,6 +140,7 @@ class EstimatorConfig:
     retrieval_views: int = 0
     rotations: tuple[float, ...] = (0.0,)
     rotation_candidates: int = 0
+    first_pass_points: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -169,6 +174,10 @@ class EstimatorConfig:
                 or self.rotation_candidates < 0:
             raise ValueError(f"rotation_candidates: expected an int >= 0 (0 = every hypothesis), got "
                              f"{self.rotation_candidates!r}")
+        if isinstance(self.first_pass_points, bool) or not isinstance(self.first_pass_points, int) \
+                or self.first_pass_points < 0:
+            raise ValueError(f"first_pass_points: expected an int >= 0 (0 = the whole template), got "
+                             f"{self.first_pass_points!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -286,6 +295,7 @@ class PoseEstimator:
         self.model = model.eval()
         self._obj = template.to_batch()
         self._cache: dict | None = None
+        self._sub: tuple | None = None          # (point indices, object batch, object cache) of the first pass
 
     @property
     def use_kernels(self) -> bool:
@@ -347,10 +357,37 @@ class PoseEstimator:
         return best
 
     def _first_pass(self, crop: np.ndarray) -> dict:
-        """The network on ``crop`` against the whole template."""
+        """The network on ``crop`` against the template's first-pass points (the whole template, or the
+        ``first_pass_points`` subset with view retrieval); ``pred["point_idx"]``: the template indices of the
+        points it ran on (absent for the whole template)."""
         x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+        sub = self._first_pass_subset()
         with torch.inference_mode(), self._autocast():
-            return self.model({"image": x, **self._obj, **self._object_cache()})
+            if sub is None:
+                return self.model({"image": x, **self._obj, **self._object_cache()})
+            idx, obj, cache = sub
+            pred = self.model({"image": x, **obj, **cache})
+        pred["point_idx"] = idx
+        return pred
+
+    def _first_pass_subset(self) -> tuple | None:
+        """``(idx, object batch, {"obj_cache": ...} or {})`` of the strided first-pass subset, or None for the
+        whole template (no retrieval, ``first_pass_points`` 0 or >= the template's points)."""
+        cfg = self.config
+        M = self.template.num_points
+        if not (0 < cfg.retrieval_views < self.template.num_views and 0 < cfg.first_pass_points < M):
+            return None
+        use_cache = self._caching()
+        if self._sub is None or bool(self._sub[2]) != use_cache or (
+                use_cache and not self.model.cache_is_current(self._sub[2]["obj_cache"])):
+            idx = torch.linspace(0, M - 1, cfg.first_pass_points, dtype=torch.float64).round().long().unique()
+            obj = {k: v[:, idx] for k, v in self._obj.items()}
+            cache = {}
+            if use_cache:
+                with torch.inference_mode(), self._autocast():
+                    cache = {"obj_cache": self.model.encode_object(obj)}
+            self._sub = (idx, obj, cache)
+        return self._sub
 
     def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None
                        ) -> PoseResult:
@@ -379,8 +416,11 @@ class PoseEstimator:
 
     def view_scores(self, pred: dict) -> torch.Tensor:
         """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a
-        forward's output on the whole template)."""
-        v = self.template.view_idx[pred["kept_idx"][0]]
+        forward's output on the template, or on its points ``pred["point_idx"]``)."""
+        kept = pred["kept_idx"][0]
+        if "point_idx" in pred:
+            kept = pred["point_idx"][kept]
+        v = self.template.view_idx[kept]
         score = pred["obj_score"][0].float() * pred["kept_mask"][0].float()
         return torch.zeros(self.template.num_views).index_add_(0, v, score)
 
@@ -393,13 +433,17 @@ class PoseEstimator:
     def _autocast(self):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=resolve_precision(self.config.precision) == "bf16")
 
+    def _caching(self) -> bool:
+        """Whether the object side is cached (``cache_object``, a :class:`PoseMatcher` in eval mode)."""
+        from ..model import PoseMatcher
+
+        return bool(self.config.cache_object) and isinstance(self.model, PoseMatcher) and not self.model.training
+
     def _object_cache(self) -> dict:
         """``{"obj_cache": ...}`` for the model's forward (built on first use, rebuilt when the model or its
         weights changed), or ``{}`` when caching is off or the model is not a :class:`PoseMatcher`."""
-        from ..model import PoseMatcher
-
         m = self.model
-        if not self.config.cache_object or not isinstance(m, PoseMatcher) or m.training:
+        if not self._caching():
             return {}
         if self._cache is None or not m.cache_is_current(self._cache):
             with torch.inference_mode(), self._autocast():

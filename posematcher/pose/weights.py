@@ -54,6 +54,7 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "retrieval_views": 0,        # EstimatorConfig.retrieval_views
     "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
     "rotation_candidates": 0,    # EstimatorConfig.rotation_candidates
+    "first_pass_points": 0,      # EstimatorConfig.first_pass_points (0 = the whole template)
     "template_crop": 256,        # reference crop side (build_template's crop_size)
     "template_crop_pad": 1.2,    # build_template's crop_pad
     "template_points": 16384,    # build_template's max_points

@@ -344,6 +344,64 @@ class TestRetrieval:
         r1 = full.estimate(img, K)
         assert "retrieval_pass1" not in r1.timings and r1.n_matches == r0.n_matches
 
+    def test_first_pass_on_a_strided_subset(self, template, monkeypatch):
+        """first_pass_points = n: pass 1 runs on n template points strided over every view (with its own
+        object cache), its view scores map back to the template's views, and pass 2 gets the full points of
+        the retrieved views."""
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        M = template.num_points
+        est = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none",
+                            first_pass_points=M // 2)
+        sizes, picked = [], {}
+        real_fwd = loose.forward
+
+        def fwd(data):
+            sizes.append(data["obj_pts3d"].shape[1])
+            return real_fwd(data)
+
+        monkeypatch.setattr(loose, "forward", fwd)
+        orig = est.retrieve_points
+
+        def spy(pred, k):
+            picked["pred"], picked["sel"] = pred, orig(pred, k)
+            return picked["sel"]
+
+        monkeypatch.setattr(est, "retrieve_points", spy)
+        img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
+        res = est.estimate(img, K)
+        idx = picked["pred"]["point_idx"]
+        assert sizes[0] == len(idx) == M // 2 and (idx[1:] > idx[:-1]).all()
+        # every view keeps its share of the subset
+        per_view = torch.bincount(template.view_idx[idx], minlength=template.num_views)
+        full = torch.bincount(template.view_idx, minlength=template.num_views)
+        assert (per_view - full / 2).abs().max() <= 1
+        # the scores of the subset's kept points land on their own views
+        pred = picked["pred"]
+        s = est.view_scores(pred)
+        v = template.view_idx[idx[pred["kept_idx"][0]]]
+        w = pred["obj_score"][0].float() * pred["kept_mask"][0].float()
+        for j in range(template.num_views):
+            assert torch.allclose(s[j], w[v == j].sum(), rtol=1e-5, atol=1e-6)
+        # pass 2: every point of the two retrieved views
+        views = set(template.view_idx[picked["sel"]].tolist())
+        assert len(views) == 2 and sizes[1] == int(torch.isin(template.view_idx, torch.tensor(sorted(views))).sum())
+        assert res.n_matches > 0 and set(template.view_idx[torch.from_numpy(res.matches["template_idx"])].tolist()) <= views
+        # the subset's cache gives what the uncached forward gives
+        nocache = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none",
+                                first_pass_points=M // 2, cache_object=False)
+        assert est._sub[2] and not nocache._first_pass_subset()[2]
+        a, b = est._first_pass(img), nocache._first_pass(img)
+        assert torch.equal(a["kept_idx"], b["kept_idx"]) and torch.allclose(a["obj_score"], b["obj_score"], atol=1e-5)
+
+    @pytest.mark.parametrize("kw", [{"retrieval_views": 0}, {"first_pass_points": 10 ** 6}, {"first_pass_points": 0}])
+    def test_first_pass_points_off(self, template, kw):
+        """Without retrieval, with 0 or with more points than the template: the first pass is the whole template."""
+        est = PoseEstimator(template, model=tiny_pose_model(), crop_size=64, refine="none",
+                            **{"retrieval_views": 2, "first_pass_points": 50, **kw})
+        assert est._first_pass_subset() is None
+        img = np.zeros((64, 64, 3), np.uint8)
+        assert "point_idx" not in est._first_pass(img)
+
 
 class TestInputs:
     @pytest.mark.parametrize("image", [np.zeros((120, 160, 4), np.uint8), np.zeros((4, 4, 3), np.uint8),
@@ -377,7 +435,8 @@ class TestInputs:
     @pytest.mark.parametrize("kw", [{"crop_size": 30}, {"reproj_px": 0}, {"refine": "4d"}, {"ransac_iters": 0},
                                     {"precision": "fp16"}, {"retrieval_views": -1}, {"retrieval_views": True},
                                     {"retrieval_views": 1.5}, {"rotations": ()}, {"rotations": (0.0, float("nan"))},
-                                    {"rotations": 90.0}, {"rotations": ("a",)}])
+                                    {"rotations": 90.0}, {"rotations": ("a",)}, {"first_pass_points": -1},
+                                    {"first_pass_points": 2.5}, {"first_pass_points": True}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
