@@ -33,7 +33,9 @@ class Case:
 
     ``make()`` builds the inputs (outside the measurement) and returns ``(kernel_fn, reference_fn)``, two
     zero-argument callables over the same inputs.  ``compare(kernel_out, reference_out) -> float`` gives the
-    max abs error checked against ``tol``.
+    max abs error checked against ``tol``.  ``bound()`` (optional) returns a zero-argument callable timed in the
+    kernel's subprocess as ``bound_ms``: the work the kernel cannot avoid (e.g. its GEMM through torch's BLAS).
+    ``flops`` (optional): the kernel's floating-point operations, reported as ``gflops`` (per second).
     """
     op: str
     name: str
@@ -42,6 +44,8 @@ class Case:
     compare: Callable[[Any, Any], float] | None = None
     repeats: int = 5
     extra: dict = field(default_factory=dict)
+    bound: Callable[[], Callable[[], Any]] | None = None
+    flops: float | None = None
 
 
 def max_abs_diff(a: Any, b: Any) -> float:
@@ -125,6 +129,8 @@ def worker(args: argparse.Namespace) -> None:
             rec["error"] = f"kernel output differs from the reference: max_abs_err {err:.3g} > tol {case.tol:.3g}"
         else:  # timed only once its output matched the reference
             rec.update(kernel_ms=_median_ms(kernel_fn, case.repeats), kernel_peak_mb=peak)
+            if case.bound is not None:
+                rec["bound_ms"] = _median_ms(case.bound(), case.repeats)
     with open(args.result, "w") as f:
         json.dump(rec, f)
 
@@ -152,6 +158,8 @@ def run_case(module: str, case: Case, threads: int, quick: bool) -> dict:
                 return rec
     if rec.get("kernel_ms"):
         rec["speedup"] = rec["reference_ms"] / rec["kernel_ms"]
+        if case.flops:
+            rec["gflops"] = case.flops / rec["kernel_ms"] / 1e6
     return rec
 
 

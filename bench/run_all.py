@@ -20,8 +20,8 @@ sys.path.insert(0, str(BENCH_DIR.parent))
 
 from _harness import run_case  # noqa: E402
 
-COLUMNS = ("op", "case", "threads", "kernel_ms", "reference_ms", "speedup", "kernel_peak_mb", "reference_peak_mb",
-           "max_abs_err")
+COLUMNS = ("op", "case", "threads", "kernel_ms", "reference_ms", "speedup", "bound_ms", "gflops", "kernel_peak_mb",
+           "reference_peak_mb", "max_abs_err")
 
 
 def fmt(v) -> str:
@@ -41,14 +41,17 @@ def table(records: list[dict]) -> str:
 
 
 def machine() -> str:
+    """The CPU (lscpu model name), its SIMD level, the platform, and the load average when the run started (a
+    quiet machine reads ~0)."""
+    import os
+
     import torch
 
-    cpu = "?"
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}; {platform.system()} {platform.machine()}; Python {platform.python_version()}; torch {torch.__version__}"
+    from posematcher.ops.cpu import cpu_model_name, simd_level
+
+    load = os.getloadavg()[0]
+    return (f"{cpu_model_name()} ({simd_level()}), {os.cpu_count()} cores; {platform.system()} {platform.machine()}; Python "
+            f"{platform.python_version()}; torch {torch.__version__}; load average {load:.2f} at start")
 
 
 def main(argv=None) -> int:

@@ -717,6 +717,7 @@ PYBIND11_MODULE(_core, m) {
   }
   // ==== end module defs: linear_attention ====
   // ==== module defs: dual_softmax_match ====
+  m.attr("dual_softmax_lanes") = pm::dual_softmax_lanes();
   m.def("dual_softmax_match", &pm_match_bind::dual_softmax_match_py, py::arg("feat_i"), py::arg("feat_o"),
         py::arg("temperature") = 0.1, py::arg("threshold") = 0.1, py::arg("mask_i") = py::none(),
         py::arg("mask_o") = py::none(), py::arg("scale") = "cosine", py::arg("num_threads") = 0,

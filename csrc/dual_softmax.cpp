@@ -123,6 +123,121 @@ inline double exp_det(double x) {
 template <typename T>
 constexpr T kNegInf = -std::numeric_limits<T>::infinity();
 
+// Explicit SIMD for the element-wise passes over S (GCC / Clang vector extensions: the compiler lowers them to the
+// widest vectors -march allows -- AVX-512, AVX2, or SSE2 pairs for portable wheels).  GCC's auto-vectoriser left
+// these loops scalar in the parallel region (exp_det's clamps and the argmax selects), ~5x slower than the GEMM.
+// kLanes is a multiple of the vector width on every target, and every entry of S goes through the same vector
+// code (rows are padded to kLanes with -inf), so an entry's value never depends on where it sits.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic ignored "-Wpsabi"  // wide vectors stay inside this file's inlined helpers: no ABI crossing
+#endif
+// -DPM_DS_LANES=16 builds the AVX-512 lane count on any machine (the tests of that path on an AVX2 machine).
+#if defined(PM_DS_LANES)
+constexpr int64_t kLanes = PM_DS_LANES;
+#elif defined(__AVX512F__)
+constexpr int64_t kLanes = 16;
+#else
+constexpr int64_t kLanes = 8;
+#endif
+static_assert(kLanes == 4 || kLanes == 8 || kLanes == 16, "PM_DS_LANES: 4, 8 or 16 (Mp pads rows to 16)");
+
+template <typename T>
+struct Simd;
+template <>
+struct Simd<float> {
+  typedef float V __attribute__((vector_size(kLanes * 4)));
+  typedef int32_t VI __attribute__((vector_size(kLanes * 4)));
+};
+template <>
+struct Simd<double> {
+  typedef double V __attribute__((vector_size(kLanes * 8)));
+  typedef int64_t VI __attribute__((vector_size(kLanes * 8)));
+};
+
+#define PM_DS_INLINE inline __attribute__((always_inline))
+template <typename V, typename T>
+PM_DS_INLINE V vload(const T* p) {
+  V v;
+  std::memcpy(&v, p, sizeof(V));
+  return v;
+}
+template <typename V, typename T>
+PM_DS_INLINE void vstore(T* p, const V& v) {
+  std::memcpy(p, &v, sizeof(V));
+}
+template <typename V, typename T>
+PM_DS_INLINE V vsplat(T x) {
+  return V{} + x;
+}
+template <typename T, typename V>
+PM_DS_INLINE T vmax_lanes(const V& v) {
+  T m = v[0];
+  for (int64_t k = 1; k < kLanes; ++k) m = v[k] > m ? v[k] : m;
+  return m;
+}
+template <typename T, typename V>
+PM_DS_INLINE T vsum_lanes(const V& v) {  // pairwise, a fixed order
+  V a = v;
+  for (int64_t w = kLanes / 2; w >= 1; w /= 2)
+    for (int64_t k = 0; k < w; ++k) a[k] += a[k + w];
+  return a[0];
+}
+
+// exp_det's operations on a vector (the same constants and steps).
+PM_DS_INLINE Simd<float>::V vexp(Simd<float>::V x) {
+  using V = Simd<float>::V;
+  using VI = Simd<float>::VI;
+  const V lo = vsplat<V>(-87.33654f), hi = vsplat<V>(88.0f);
+  V xc = x < lo ? lo : x;
+  xc = xc > hi ? hi : xc;
+  const V n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  V r = xc - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  const V z = r * r;
+  V y = vsplat<V>(1.9875691500e-4f);
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * z + r + 1.0f;
+  const VI bits = (__builtin_convertvector(n, VI) + 127) << 23;
+  V sc;
+  std::memcpy(&sc, &bits, sizeof(V));
+  return x < lo ? V{} : y * sc;
+}
+
+PM_DS_INLINE Simd<double>::V vexp(Simd<double>::V x) {
+  using V = Simd<double>::V;
+  using VI = Simd<double>::VI;
+  const V lo = vsplat<V>(-708.3964185322641), hi = vsplat<V>(709.0);
+  V xc = x < lo ? lo : x;
+  xc = xc > hi ? hi : xc;
+  const V n = (xc * 1.4426950408889634 + 6755399441055744.0) - 6755399441055744.0;
+  V r = xc - n * 6.93147180369123816490e-01;
+  r = r - n * 1.90821492927058770002e-10;
+  V y = vsplat<V>(1.0 / 6227020800.0);
+  y = y * r + 1.0 / 479001600.0;
+  y = y * r + 1.0 / 39916800.0;
+  y = y * r + 1.0 / 3628800.0;
+  y = y * r + 1.0 / 362880.0;
+  y = y * r + 1.0 / 40320.0;
+  y = y * r + 1.0 / 5040.0;
+  y = y * r + 1.0 / 720.0;
+  y = y * r + 1.0 / 120.0;
+  y = y * r + 1.0 / 24.0;
+  y = y * r + 1.0 / 6.0;
+  y = y * r + 0.5;
+  y = y * r + 1.0;
+  y = y * r + 1.0;
+  const VI bits = (__builtin_convertvector(n, VI) + 1023) << 52;
+  V sc;
+  std::memcpy(&sc, &bits, sizeof(V));
+  return x < lo ? V{} : y * sc;
+}
+
+inline int64_t round_lanes(int64_t n) { return (n + kLanes - 1) / kLanes * kLanes; }
+
 // Stripe height for nv valid rows: at least ~8 stripes when there are few rows (parallelism), at most 64.
 inline int64_t stripe_rows(int64_t nv) {
   const int64_t h = ((nv + 7) / 8 + 7) / 8 * 8;
@@ -312,34 +427,38 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
   T* mr = w.mr.data();
   T* sr = w.sr.data();
   T* ls = w.ls.data();
-  std::fill(cm, cm + M, kNegInf<T>);
+  using V = typename Simd<T>::V;
+  using VI = typename Simd<T>::VI;
+  std::fill(cm, cm + Mp, kNegInf<T>);
   std::fill(mr, mr + hh, kNegInf<T>);
   std::fill(sr, sr + hh, T(0));
+  // The vector loops run to a multiple of kLanes: the padding columns [M, Mp) of S are -inf (exp -> 0, never a max).
+  for (int64_t r = 0; r < hh; ++r) std::fill(S + r * Mp + M, S + (r + 1) * Mp, kNegInf<T>);
 
   // Stage 1: S by column blocks; online row max / sum of exp and the stripe's column max while the block is hot.
   for (int64_t o0 = 0; o0 < M; o0 += kGemmCols) {
-    const int64_t wb = std::min(kGemmCols, M - o0);
+    const int64_t wb = std::min(kGemmCols, M - o0), wv = round_lanes(wb);
     gemm_block(c, A, hh, o0, wb, w, true);
     T* cmb = cm + o0;
     for (int64_t r = 0; r < hh; ++r) {
       const T* row = S + r * Mp + o0;
-      T bm = kNegInf<T>;
-#pragma omp simd reduction(max : bm)
-      for (int64_t o = 0; o < wb; ++o) {
-        const T x = row[o];
-        bm = x > bm ? x : bm;
-        cmb[o] = x > cmb[o] ? x : cmb[o];
+      V bmv = vsplat<V>(kNegInf<T>);
+      for (int64_t o = 0; o < wv; o += kLanes) {
+        const V x = vload<V>(row + o);
+        const V cv = vload<V>(cmb + o);
+        bmv = x > bmv ? x : bmv;
+        vstore(cmb + o, V(x > cv ? x : cv));
       }
+      const T bm = vmax_lanes<T>(bmv);
       if (bm > mr[r]) {
         sr[r] *= exp_det(mr[r] - bm);
         mr[r] = bm;
       }
       if (mr[r] == kNegInf<T>) continue;
-      const T m = mr[r];
-      T s = 0;
-#pragma omp simd reduction(+ : s)
-      for (int64_t o = 0; o < wb; ++o) s += exp_det(row[o] - m);
-      sr[r] += s;
+      const V mv = vsplat<V>(mr[r]);
+      V sv = V{};
+      for (int64_t o = 0; o < wv; o += kLanes) sv += vexp(vload<V>(row + o) - mv);
+      sr[r] += vsum_lanes<T>(sv);
     }
   }
   for (int64_t r = 0; r < hh; ++r) {
@@ -356,28 +475,29 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
   T* mns = w.mns.data();
   T* l1 = w.l1.data();
   T* l2 = w.l2.data();
+  const V zero = V{}, ninf = vsplat<V>(kNegInf<T>);
   for (int64_t o0 = 0; o0 < M; o0 += kColBlock) {
-    const int64_t wb = std::min(kColBlock, M - o0);
+    const int64_t wb = std::min(kColBlock, M - o0), wv = round_lanes(wb);
     T* am = acc.m + o0;
     T* as = acc.s + o0;
     T* as2 = acc.s2 + o0;
     T* av = acc.v + o0;
     I* ai = acc.idx + o0;
     const T* cmb = cm + o0;
-#pragma omp simd
-    for (int64_t o = 0; o < wb; ++o) {
-      const T mo = am[o];
-      const T mn = cmb[o] > mo ? cmb[o] : mo;
-      const T base = mn == kNegInf<T> ? T(0) : mn;  // all rows masked so far: keep the sums at 0, no NaN
-      const T d = mo - base;
-      const T f = exp_det(d);
-      as[o] *= f;
-      as2[o] *= f;
-      av[o] += d;
-      am[o] = mn;
-      mns[o] = base;
-      l1[o] = 0;
-      l2[o] = 0;
+    for (int64_t o = 0; o < wv; o += kLanes) {
+      const V mo = vload<V>(am + o);
+      const V cmv = vload<V>(cmb + o);
+      const V mn = cmv > mo ? cmv : mo;
+      const V base = mn == ninf ? zero : mn;  // all rows masked so far: keep the sums at 0, no NaN
+      const V d = mo - base;
+      const V f = vexp(d);
+      vstore(as + o, V(vload<V>(as + o) * f));
+      vstore(as2 + o, V(vload<V>(as2 + o) * f));
+      vstore(av + o, V(vload<V>(av + o) + d));
+      vstore(am + o, mn);
+      vstore(mns + o, base);
+      vstore(l1 + o, zero);
+      vstore(l2 + o, zero);
     }
     for (int64_t r = 0; r < hh; ++r) {
       const T* row = S + r * Mp + o0;
@@ -387,25 +507,29 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
         const int64_t nb = std::min<int64_t>(kColBlock, M - (r + 1 < hh ? o0 : o0 + kColBlock));
         for (int64_t j = 0; j < nb; j += 64 / static_cast<int64_t>(sizeof(T))) __builtin_prefetch(next + j);
       }
-      const T m = mr[r], l = ls[r];
       const I gi = c.rows[r0 + r];
-      int any = 0;
-#pragma omp simd reduction(| : any)
-      for (int64_t o = 0; o < wb; ++o) {
-        const T x = row[o];
-        const T d = x - mns[o];
-        const T e = exp_det(d);
-        const T rl = (x - m) - l;  // log softmax_row
-        const T rr = exp_det(rl);
-        l1[o] += e;
-        l2[o] += e * rr;
-        const T t = d + rl;
-        const bool up = t > av[o];
-        av[o] = up ? t : av[o];
-        ai[o] = up ? gi : ai[o];
-        any |= static_cast<int>(rl >= cand_lo);
+      const V mv = vsplat<V>(mr[r]), lv = vsplat<V>(ls[r]), clo = vsplat<V>(cand_lo);
+      const VI giv = vsplat<VI>(gi);
+      VI anyv = VI{};
+      for (int64_t o = 0; o < wv; o += kLanes) {
+        const V x = vload<V>(row + o);
+        const V d = x - vload<V>(mns + o);
+        const V e = vexp(d);
+        const V rl = (x - mv) - lv;  // log softmax_row
+        const V rr = vexp(rl);
+        vstore(l1 + o, V(vload<V>(l1 + o) + e));
+        vstore(l2 + o, V(vload<V>(l2 + o) + e * rr));
+        const V t = d + rl;
+        const V a = vload<V>(av + o);
+        const VI up = t > a;
+        vstore(av + o, V(up ? t : a));
+        vstore(ai + o, VI(up ? giv : vload<VI>(ai + o)));
+        anyv |= rl >= clo;
       }
+      bool any = false;
+      for (int64_t k = 0; k < kLanes; ++k) any |= anyv[k] != 0;
       if (c.one_pass && any) {
+        const T m = mr[r], l = ls[r];
         for (int64_t o = 0; o < wb; ++o) {
           const T x = row[o];
           const T rl = (x - m) - l;
@@ -413,10 +537,9 @@ void stripe_pass(const Ctx<T>& c, int64_t r0, int64_t hh, Work<T>& w, const ColA
         }
       }
     }
-#pragma omp simd
-    for (int64_t o = 0; o < wb; ++o) {
-      as[o] += l1[o];
-      as2[o] += l2[o];
+    for (int64_t o = 0; o < wv; o += kLanes) {
+      vstore(as + o, V(vload<V>(as + o) + vload<V>(l1 + o)));
+      vstore(as2 + o, V(vload<V>(as2 + o) + vload<V>(l2 + o)));
     }
   }
 }
@@ -502,6 +625,8 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
   AVec<T> packed_fo;
 #endif
   AVec<T> col_m(Mp), col_ls(Mp), col_s(Mp), col_lp(Mp), col_ms(Mp), col_lss(Mp);
+  std::fill(col_ms.begin() + M, col_ms.end(), T(0));  // padding columns of the second pass: u = -inf there
+  std::fill(col_lss.begin() + M, col_lss.end(), std::numeric_limits<T>::infinity());
   AVec<I> col_idx(Mp);
   AVec<T> row_m(N), row_ls(N), row_s(N), row_conf(N);
   AVec<I> rows(N), row_best(N);
@@ -574,11 +699,11 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
       tid = omp_get_thread_num();
 #endif
       const ColAcc<T> acc = acc_of(q);
-      std::fill(acc.m, acc.m + M, kNegInf<T>);
-      std::fill(acc.s, acc.s + M, T(0));
-      std::fill(acc.s2, acc.s2 + M, T(0));
-      std::fill(acc.v, acc.v + M, kNegInf<T>);
-      std::fill(acc.idx, acc.idx + M, I(-1));
+      std::fill(acc.m, acc.m + Mp, kNegInf<T>);
+      std::fill(acc.s, acc.s + Mp, T(0));
+      std::fill(acc.s2, acc.s2 + Mp, T(0));
+      std::fill(acc.v, acc.v + Mp, kNegInf<T>);
+      std::fill(acc.idx, acc.idx + Mp, I(-1));
       const int64_t s0 = q * ns / Q, s1 = (q + 1) * ns / Q;
       for (int64_t s = s0; s < s1; ++s) {
         const int64_t r0 = s * c.h;
@@ -701,8 +826,10 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
       std::fill(bu, bu + hh, kNegInf<T>);
       std::fill(bx, bx + hh, T(0));
       std::fill(bo, bo + hh, I(-1));
+      using V = typename Simd<T>::V;
+      for (int64_t r = 0; r < hh; ++r) std::fill(S + r * Mp + M, S + (r + 1) * Mp, kNegInf<T>);  // padding
       for (int64_t o0 = 0; o0 < M; o0 += kGemmCols) {
-        const int64_t wb = std::min(kGemmCols, M - o0);
+        const int64_t wb = std::min(kGemmCols, M - o0), wv = round_lanes(wb);
         gemm_block(c, A, hh, o0, wb, w, true);
         const T* cms = col_ms.data() + o0;    // masked column: 0
         const T* clss = col_lss.data() + o0;  // masked column: +inf
@@ -710,15 +837,16 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
         for (int64_t r = 0; r < hh; ++r) {
           const int64_t g = rows[r0 + r];
           if (!is_cand[g]) continue;
-          const T rm = row_m[g], rls = row_ls[g];
+          const V rm = vsplat<V>(row_m[g]), rls = vsplat<V>(row_ls[g]);
           const T* row = S + r * Mp + o0;
-          T mx = kNegInf<T>;
-#pragma omp simd reduction(max : mx)
-          for (int64_t o = 0; o < wb; ++o) {
-            const T x = row[o];
-            u[o] = ((x - rm) - rls) + ((x - cms[o]) - clss[o]);  // log P + const; masked column: -inf
-            mx = u[o] > mx ? u[o] : mx;
+          V mxv = vsplat<V>(kNegInf<T>);
+          for (int64_t o = 0; o < wv; o += kLanes) {
+            const V x = vload<V>(row + o);
+            const V uo = ((x - rm) - rls) + ((x - vload<V>(cms + o)) - vload<V>(clss + o));  // log P + const
+            vstore(u + o, uo);                                                                // masked: -inf
+            mxv = uo > mxv ? uo : mxv;
           }
+          const T mx = vmax_lanes<T>(mxv);
           if (mx > bu[r]) {
             int64_t o = 0;
             while (u[o] != mx) ++o;
@@ -755,6 +883,8 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
 }
 
 }  // namespace
+
+int dual_softmax_lanes() { return static_cast<int>(kLanes); }
 
 template <typename T>
 void dual_softmax_check_range(const T* feat_i, const T* feat_o, const DualSoftmaxParams& p) {

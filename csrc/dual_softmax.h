@@ -58,6 +58,9 @@ struct DualSoftmaxMatches {
   std::vector<T> conf;
 };
 
+// Lanes of the explicit-SIMD element-wise passes this build uses (16 with AVX-512 or -DPM_DS_LANES=16, else 8).
+int dual_softmax_lanes();
+
 // Throws std::invalid_argument when the similarity could overflow T (see the bound above).
 template <typename T>
 void dual_softmax_check_range(const T* feat_i, const T* feat_o, const DualSoftmaxParams& p);

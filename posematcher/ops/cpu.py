@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-__all__ = ["PRECISIONS", "cpu_flags", "cpu_model_name", "has_native_bf16", "resolve_precision"]
+__all__ = ["PRECISIONS", "cpu_flags", "cpu_model_name", "has_native_bf16", "resolve_precision", "simd_level"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -46,6 +46,13 @@ def cpu_model_name() -> str:
         if line.startswith("model name"):
             return line.split(":", 1)[1].strip() or "unknown"
     return "unknown"
+
+
+def simd_level() -> str:
+    """The widest vector extension of this CPU: ``"AMX"``, ``"AVX-512"``, ``"AVX2"`` or ``"baseline"``."""
+    f = cpu_flags()
+    return ("AMX" if "amx_tile" in f or "amx_bf16" in f else "AVX-512" if "avx512f" in f else
+            "AVX2" if "avx2" in f else "baseline")
 
 
 def has_native_bf16() -> bool:

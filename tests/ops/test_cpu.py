@@ -46,3 +46,10 @@ def test_cpu_model_name_is_the_cpuinfo_model_name():
         want = next((ln.split(":", 1)[1].strip() for ln in p.read_text().splitlines()
                      if ln.startswith("model name")), "unknown") or "unknown"
         assert name == want
+
+
+@pytest.mark.parametrize("flags, want", [({"avx2", "fma"}, "AVX2"), ({"avx2", "avx512f"}, "AVX-512"),
+                                         ({"avx512f", "amx_tile", "amx_bf16"}, "AMX"), ({"sse2"}, "baseline")])
+def test_simd_level_follows_the_cpu_flags(monkeypatch, flags, want):
+    monkeypatch.setattr(cpu, "cpu_flags", lambda: frozenset(flags))
+    assert cpu.simd_level() == want
