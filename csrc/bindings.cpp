@@ -9,6 +9,8 @@ namespace py = pybind11;
 
 // ==== section: linear_attention / io_attention (csrc/linear_attention.h) ====
 #include <algorithm>
+#include <functional>
+#include <type_traits>
 #include <cstdlib>
 #include <new>
 #include <vector>
@@ -495,6 +497,8 @@ py::array topk_prune_py(const py::handle& score, const py::handle& k, const py::
 
 // ==== section: pose_metrics (csrc/pose_metrics.h) ====
 #include <algorithm>
+#include <functional>
+#include <type_traits>
 #include <limits>
 #include <memory>
 #include <vector>
@@ -562,10 +566,15 @@ Poses poses_arg(const py::object& R_est, const py::object& t_est, const py::obje
   return p;
 }
 
-using Kernel = void (*)(const double*, int64_t, const double*, const double*, const double*, const double*, int64_t,
-                        double*, int);
+using Kernel = std::function<void(const double*, int64_t, const double*, const double*, const double*, const double*,
+                                   int64_t, double*, int)>;
 
-py::array_t<double> pose_fn(Kernel fn, const py::object& points, const py::object& R_est, const py::object& t_est,
+int grid_arg(int grid) {
+  if (grid < -1 || grid > 1) throw py::value_error("grid: expected -1 (auto), 0 (tree only) or 1, got " + std::to_string(grid));
+  return grid;
+}
+
+py::array_t<double> pose_fn(const Kernel& fn, const py::object& points, const py::object& R_est, const py::object& t_est,
                             const py::object& R_gt, const py::object& t_gt, int num_threads) {
   pm::DType dt = pm::DType::F64;
   int64_t P = 0;
@@ -582,7 +591,7 @@ py::array_t<double> pose_fn(Kernel fn, const py::object& points, const py::objec
 }
 
 template <typename Method>
-py::array_t<double> index_fn(const pm::PointIndex& index, Method method, const py::object& R_est,
+py::array_t<double> index_fn(const pm::PointIndex& index, const Method& method, const py::object& R_est,
                              const py::object& t_est, const py::object& R_gt, const py::object& t_gt,
                              int num_threads) {
   pm::DType dt = pm::DType::F64;
@@ -592,7 +601,10 @@ py::array_t<double> index_fn(const pm::PointIndex& index, Method method, const p
   const int nt = pm::resolve_threads(num_threads);
   {
     py::gil_scoped_release release;
-    (index.*method)(p.R_est.data(), p.t_est.data(), p.R_gt.data(), p.t_gt.data(), p.K, o, nt);
+    if constexpr (std::is_member_function_pointer_v<Method>)
+      (index.*method)(p.R_est.data(), p.t_est.data(), p.R_gt.data(), p.t_gt.data(), p.K, o, nt);
+    else
+      method(index, p.R_est.data(), p.t_est.data(), p.R_gt.data(), p.t_gt.data(), p.K, o, nt);
   }
   return out;
 }
@@ -614,12 +626,16 @@ void define(py::module_& m) {
   m.def(
       "pose_adds",
       [](const py::object& points, const py::object& R_est, const py::object& t_est, const py::object& R_gt,
-         const py::object& t_gt, int num_threads) {
-        return pose_fn(&pm::pose_adds, points, R_est, t_est, R_gt, t_gt, num_threads);
+         const py::object& t_gt, int num_threads, int grid) {
+        const int g = grid_arg(grid);
+        return pose_fn([g](const double* a, int64_t P, const double* b, const double* c, const double* d,
+                           const double* e, int64_t K, double* o, int nt) { pm::pose_adds(a, P, b, c, d, e, K, o, nt, g); },
+                       points, R_est, t_est, R_gt, t_gt, num_threads);
       },
       py::arg("points"), py::arg("R_est"), py::arg("t_est"), py::arg("R_gt"), py::arg("t_gt"),
-      py::arg("num_threads") = 0,
-      (std::string("ADD-S (BOP pose_error.adi), exact, via a KD-tree built for this call ") + kPoseDoc).c_str());
+      py::arg("num_threads") = 0, py::arg("grid") = -1,
+      (std::string("ADD-S (BOP pose_error.adi), exact, via a KD-tree built for this call (and, with many poses, a "
+                   "cell grid; grid=-1 auto, 0 tree only, 1 grid) ") + kPoseDoc).c_str());
 
   py::class_<pm::PointIndex, std::shared_ptr<pm::PointIndex>>(
       m, "PointIndex",
@@ -669,11 +685,18 @@ void define(py::module_& m) {
       .def(
           "adds",
           [](const pm::PointIndex& self, const py::object& R_est, const py::object& t_est, const py::object& R_gt,
-             const py::object& t_gt, int num_threads) {
-            return index_fn(self, &pm::PointIndex::adds, R_est, t_est, R_gt, t_gt, num_threads);
+             const py::object& t_gt, int num_threads, int grid) {
+            const int g = grid_arg(grid);
+            return index_fn(
+                self,
+                [g](const pm::PointIndex& s, const double* a, const double* b, const double* c, const double* d,
+                    int64_t K, double* o, int nt) { s.adds(a, b, c, d, K, o, nt, g); },
+                R_est, t_est, R_gt, t_gt, num_threads);
           },
           py::arg("R_est"), py::arg("t_est"), py::arg("R_gt"), py::arg("t_gt"), py::arg("num_threads") = 0,
-          "(R_est [K, 3, 3], t_est [K, 3], R_gt [K, 3, 3], t_gt [K, 3], num_threads=0) -> ADD-S [K] float64.")
+          py::arg("grid") = -1,
+          "(R_est [K, 3, 3], t_est [K, 3], R_gt [K, 3, 3], t_gt [K, 3], num_threads=0, grid=-1) -> ADD-S [K] float64\n"
+          "(grid: -1 the cell grid from PointIndex.kGridMinPoses poses on, 0 the tree only, 1 the grid).")
       .def(
           "add",
           [](const pm::PointIndex& self, const py::object& R_est, const py::object& t_est, const py::object& R_gt,

@@ -146,6 +146,158 @@ struct NNSearch {
   }
 };
 
+// The cell grid of pose_metrics.h: cells of side h (the model points' median nearest-neighbour spacing) over the
+// model's box plus a margin; the cells within one cell of a model point are built, each keeping, as coordinates,
+// every point within r_c = d_c + h sqrt(3) of its centre (d_c: the centre's nearest distance).  For a query q in the
+// cell, |q - centre| <= h sqrt(3) / 2, so its nearest point p* has |p* - q| <= d_c + h sqrt(3) / 2 and
+// |p* - centre| <= r_c: the list holds p*.  r_c is inflated by a relative 1e-9 and an absolute slack covering the
+// rounding of the cell lookup.  Cells not built, or with more than kCap points, send their queries to the tree.
+struct CellGrid {
+  static constexpr int32_t kCap = 128;
+  static constexpr int64_t kMaxCells = int64_t{1} << 22;  // the dense cell table: 16 MB at most
+  double lo[3] = {0, 0, 0};
+  double inv_h = 0.0;
+  int64_t n[3] = {0, 0, 0};
+  std::vector<int32_t> id_of;   // [n0 n1 n2] dense cell -> built cell, -1 none
+  std::vector<int32_t> start;   // [built + 1] into x / y / z
+  std::vector<double> x, y, z;  // candidate coordinates, cell by cell
+
+  bool empty() const { return start.empty(); }
+
+  // The built cell of a model-frame point, or -1.
+  inline int32_t cell(double qx, double qy, double qz) const {
+    const double a = (qx - lo[0]) * inv_h, b = (qy - lo[1]) * inv_h, c = (qz - lo[2]) * inv_h;
+    if (!(a >= 0.0 && b >= 0.0 && c >= 0.0 && a < n[0] && b < n[1] && c < n[2])) return -1;
+    return id_of[(static_cast<int64_t>(c) * n[1] + static_cast<int64_t>(b)) * n[0] + static_cast<int64_t>(a)];
+  }
+
+  // Squared distance from q to the nearest candidate of built cell id.
+  inline double nearest2(int32_t id, double qx, double qy, double qz) const {
+    double m = std::numeric_limits<double>::infinity();
+    const int32_t b = start[id], e = start[id + 1];
+    const double *X = x.data(), *Y = y.data(), *Z = z.data();
+#pragma omp simd reduction(min : m)
+    for (int32_t j = b; j < e; ++j) {
+      const double d = sq(qx - X[j]) + sq(qy - Y[j]) + sq(qz - Z[j]);
+      m = d < m ? d : m;
+    }
+    return m;
+  }
+
+  // The median distance from up to 128 points (evenly spread in tree order) to their nearest other point (> 0).
+  static double spacing(const PointIndex& t) {
+    const int64_t P = t.P_, S = std::min<int64_t>(P, 128);
+    std::vector<double> d;
+    for (int64_t k = 0; k < S; ++k) {
+      const int64_t i = k * P / S;
+      double m = std::numeric_limits<double>::infinity();
+      for (int64_t j = 0; j < P; ++j) {
+        const double v = sq(t.x_[i] - t.x_[j]) + sq(t.y_[i] - t.y_[j]) + sq(t.z_[i] - t.z_[j]);
+        if (v > 0.0 && v < m) m = v;
+      }
+      if (std::isfinite(m)) d.push_back(std::sqrt(m));
+    }
+    if (d.empty()) return 0.0;
+    std::nth_element(d.begin(), d.begin() + d.size() / 2, d.end());
+    return d[d.size() / 2];
+  }
+
+  // Builds the grid of `t` (left empty for tiny or degenerate models, where the tree alone is as fast).
+  void build(const PointIndex& t, int num_threads) {
+    const int64_t P = t.P_;
+    if (P < 64) return;
+    const Node& root = t.nodes_[0];
+    double emax = 0.0, cmax = 0.0;
+    for (int d = 0; d < 3; ++d) {
+      emax = std::max(emax, root.hi[d] - root.lo[d]);
+      cmax = std::max({cmax, std::abs(root.lo[d]), std::abs(root.hi[d])});
+    }
+    if (!(emax > 0.0) || !(emax < 1e100) || !(cmax < 1e100)) return;
+    double h = spacing(t);
+    if (!(h > 1e-6 * emax)) return;
+    const double margin = 0.05 * emax;
+    for (;;) {  // coarser cells until the dense table fits
+      int64_t total = 1;
+      for (int d = 0; d < 3; ++d) {
+        n[d] = static_cast<int64_t>(std::ceil((root.hi[d] - root.lo[d] + 2.0 * margin) / h)) + 1;
+        total *= n[d];
+      }
+      if (total <= kMaxCells) break;
+      h *= 1.25;
+    }
+    for (int d = 0; d < 3; ++d) lo[d] = root.lo[d] - margin;
+    inv_h = 1.0 / h;
+    const int64_t total = n[0] * n[1] * n[2];
+    // the cells within one cell of a model point
+    id_of.assign(static_cast<size_t>(total), -1);
+    std::vector<int64_t> todo;
+    for (int64_t i = 0; i < P; ++i) {
+      const int64_t a = static_cast<int64_t>((t.x_[i] - lo[0]) * inv_h), b = static_cast<int64_t>((t.y_[i] - lo[1]) * inv_h),
+                    c = static_cast<int64_t>((t.z_[i] - lo[2]) * inv_h);
+      for (int64_t dc = -1; dc <= 1; ++dc)
+        for (int64_t db = -1; db <= 1; ++db)
+          for (int64_t da = -1; da <= 1; ++da) {
+            const int64_t aa = a + da, bb = b + db, cc = c + dc;
+            if (aa < 0 || bb < 0 || cc < 0 || aa >= n[0] || bb >= n[1] || cc >= n[2]) continue;
+            const int64_t id = (cc * n[1] + bb) * n[0] + aa;
+            if (id_of[id] == -1) {
+              id_of[id] = -2;
+              todo.push_back(id);
+            }
+          }
+    }
+    const double diag = h * std::sqrt(3.0);
+    const double slack = 1e-6 * h + 1e-14 * (cmax + margin + emax);
+    const int64_t nb = static_cast<int64_t>(todo.size());
+    std::vector<std::vector<int32_t>> lists(static_cast<size_t>(nb));
+    std::vector<uint8_t> ok(static_cast<size_t>(nb), 0);
+    const int nt = threads_for(num_threads, nb / 256 + 1);
+#pragma omp parallel for schedule(dynamic, 64) num_threads(nt) if (nt > 1)
+    for (int64_t k = 0; k < nb; ++k) {
+      const int64_t id = todo[k];
+      const int64_t a = id % n[0], b = (id / n[0]) % n[1], c = id / (n[0] * n[1]);
+      NNSearch s(t);
+      s.q[0] = lo[0] + (a + 0.5) * h;
+      s.q[1] = lo[1] + (b + 0.5) * h;
+      s.q[2] = lo[2] + (c + 0.5) * h;
+      s.run(std::numeric_limits<double>::infinity());
+      const double r = (std::sqrt(s.best) + diag) * (1.0 + 1e-9) + slack;
+      if (collect(t, 0, s.q, r * r, lists[k])) ok[k] = 1;
+      else lists[k].clear();
+    }
+    start.assign(1, 0);
+    for (int64_t k = 0; k < nb; ++k) {
+      if (!ok[k]) {
+        id_of[todo[k]] = -1;
+        continue;
+      }
+      id_of[todo[k]] = static_cast<int32_t>(start.size() - 1);
+      for (const int32_t j : lists[k]) {
+        x.push_back(t.x_[j]);
+        y.push_back(t.y_[j]);
+        z.push_back(t.z_[j]);
+      }
+      start.push_back(static_cast<int32_t>(x.size()));
+    }
+  }
+
+  // Appends the tree positions of the points within sqrt(r2) of q; false once there are more than kCap.
+  static bool collect(const PointIndex& t, int32_t ni, const double* q, double r2, std::vector<int32_t>& out) {
+    const Node& nd = t.nodes_[ni];
+    if (point_box(q, nd.lo, nd.hi) > r2) return true;
+    if (nd.dim < 0) {
+      for (int32_t i = nd.a; i < nd.b; ++i) {
+        if (sq(q[0] - t.x_[i]) + sq(q[1] - t.y_[i]) + sq(q[2] - t.z_[i]) <= r2) {
+          if (static_cast<int32_t>(out.size()) >= kCap) return false;
+          out.push_back(i);
+        }
+      }
+      return true;
+    }
+    return collect(t, nd.a, q, r2, out) && collect(t, nd.b, q, r2, out);
+  }
+};
+
 // Exact ADD-S nearest distances of W queries searched together, one SIMD lane each: a node is entered when its
 // box may still improve the bound of any lane (nearer child first, by the lanes' mean), and a leaf reached is
 // scanned for all lanes at once.  Queries arrive as W consecutive model points in tree order (spatially
@@ -327,7 +479,7 @@ void PointIndex::nearest(const double* queries, int64_t Q, double* dist, int64_t
 }
 
 double PointIndex::adds_range(const double* Re_p, const double* te_p, const double* Rg_p, const double* tg_p,
-                              int mode, double s2, int32_t begin, int32_t end) const {
+                              int mode, double s2, int32_t begin, int32_t end, const CellGrid* grid) const {
   constexpr int W = kLanes;
   const Eigen::Map<const Mat3> Re(Re_p), Rg(Rg_p);
   const Eigen::Map<const Vec3> te(te_p), tg(tg_p);
@@ -353,11 +505,15 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
     // y = R_e^T (R_g x + t_g - t_e) = A x + b;  ||y - q|| is the camera-frame distance ||h - R_e q||.
     const Mat3 A = Re.transpose() * Rg;
     const Vec3 b = Re.transpose() * dtc;
+    // Queries in a cell of the grid scan its list; the others go W at a time through the tree, each bounded by
+    // its own estimate-posed copy and by the previous group's last query (its distance plus the step).
     LaneSearch<kOrthogonal, W> s(*this);
-    for (int32_t g = begin; g < end; g += W) {
-      const int m = static_cast<int>(std::min<int32_t>(W, end - g));
+    int32_t miss[W];
+    int nm = 0;
+    double pq[3] = {0, 0, 0}, pd = std::numeric_limits<double>::infinity();
+    auto flush = [&](int m) {
       for (int l = 0; l < W; ++l) {
-        const int32_t j = g + std::min(l, m - 1);
+        const int32_t j = miss[std::min(l, m - 1)];
         const double x = x_[j], y = y_[j], z = z_[j];
         const double v0 = A(0, 0) * x + A(0, 1) * y + A(0, 2) * z + b(0);
         const double v1 = A(1, 0) * x + A(1, 1) * y + A(1, 2) * z + b(1);
@@ -365,11 +521,36 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
         s.yx[l] = v0;
         s.yy[l] = v1;
         s.yz[l] = v2;
-        s.best[l] = inflate(sq(v0 - x) + sq(v1 - y) + sq(v2 - z));  // bound: the point's own estimate-posed copy
+        const double own = sq(v0 - x) + sq(v1 - y) + sq(v2 - z);
+        const double warm = sq(pd + std::sqrt(sq(v0 - pq[0]) + sq(v1 - pq[1]) + sq(v2 - pq[2])));
+        s.best[l] = inflate(std::min(own, warm));
       }
       s.run();
       for (int l = 0; l < m; ++l) sum += std::sqrt(s.best[l]);
+      pq[0] = s.yx[m - 1];
+      pq[1] = s.yy[m - 1];
+      pq[2] = s.yz[m - 1];
+      pd = std::sqrt(s.best[m - 1]);
+    };
+    for (int32_t j = begin; j < end; ++j) {
+      if (grid != nullptr) {
+        const double x = x_[j], y = y_[j], z = z_[j];
+        const double v0 = A(0, 0) * x + A(0, 1) * y + A(0, 2) * z + b(0);
+        const double v1 = A(1, 0) * x + A(1, 1) * y + A(1, 2) * z + b(1);
+        const double v2 = A(2, 0) * x + A(2, 1) * y + A(2, 2) * z + b(2);
+        const int32_t id = grid->cell(v0, v1, v2);
+        if (id >= 0) {
+          sum += std::sqrt(grid->nearest2(id, v0, v1, v2));
+          continue;
+        }
+      }
+      miss[nm++] = j;
+      if (nm == W) {
+        flush(W);
+        nm = 0;
+      }
     }
+    if (nm > 0) flush(nm);
     return sum;
   }
   // kGeneral: descend in the model frame at y = R_e^{-1} h; evaluate ||h - R_e q|| exactly.
@@ -399,8 +580,11 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
 }
 
 void PointIndex::adds(const double* R_est, const double* t_est, const double* R_gt, const double* t_gt, int64_t K,
-                      double* out, int num_threads) const {
+                      double* out, int num_threads, int grid) const {
   if (K <= 0) return;
+  CellGrid cells;
+  if (grid > 0 || (grid < 0 && K >= kGridMinPoses)) cells.build(*this, num_threads);
+  const CellGrid* gp = cells.empty() ? nullptr : &cells;
   std::vector<int> mode(static_cast<size_t>(K));
   std::vector<double> s2(static_cast<size_t>(K), 1.0);
   for (int64_t k = 0; k < K; ++k) {
@@ -427,7 +611,8 @@ void PointIndex::adds(const double* R_est, const double* t_est, const double* R_
   for (int64_t task = 0; task < ntasks; ++task) {
     const int64_t k = task / nch, c = task % nch;
     part[task] = adds_range(R_est + 9 * k, t_est + 3 * k, R_gt + 9 * k, t_gt + 3 * k, mode[k], s2[k],
-                            static_cast<int32_t>(c * kChunk), static_cast<int32_t>(std::min(P_, (c + 1) * kChunk)));
+                            static_cast<int32_t>(c * kChunk), static_cast<int32_t>(std::min(P_, (c + 1) * kChunk)),
+                            gp);
   }
   for (int64_t k = 0; k < K; ++k) {
     double s = 0.0;
@@ -447,9 +632,9 @@ void pose_add(const double* points, int64_t P, const double* R_est, const double
 }
 
 void pose_adds(const double* points, int64_t P, const double* R_est, const double* t_est, const double* R_gt,
-               const double* t_gt, int64_t K, double* out, int num_threads) {
+               const double* t_gt, int64_t K, double* out, int num_threads, int grid) {
   const PointIndex index(points, P);
-  index.adds(R_est, t_est, R_gt, t_gt, K, out, num_threads);
+  index.adds(R_est, t_est, R_gt, t_gt, K, out, num_threads, grid);
 }
 
 }  // namespace pm

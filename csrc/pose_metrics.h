@@ -22,6 +22,12 @@
 // bound starts at the distance from the query to the point's own estimate-posed copy.  Coordinates so large that
 // squared distances overflow (|x| > ~1e150) give +inf errors, never a crash.
 //
+// With many poses (grid = -1, the default: K >= kGridMinPoses; 1: always; 0: never) ADD-S first builds a cell grid
+// over the model's box for the call: each cell keeps every point that can be the nearest neighbour of a query
+// inside it (the points within d_c + the cell's diagonal of its centre, d_c the centre's nearest distance), so a
+// query in a cell scans that short list instead of descending the tree; queries outside the grid, in cells whose
+// list would be long (empty space) or of non-orthogonal estimates take the tree.  Exact either way.
+//
 // Threading: OpenMP over (pose, chunk of points) tasks; partial sums are reduced in a fixed order, so results
 // are bit-identical for every thread count.  Entry points never touch Python objects (callable without the GIL);
 // a built PointIndex is immutable and its methods are safe to call concurrently.
@@ -32,6 +38,8 @@
 
 namespace pm {
 
+struct CellGrid;
+
 // ADD errors of K poses: out [K].
 void pose_add(const double* points, int64_t P, const double* R_est, const double* t_est, const double* R_gt,
               const double* t_gt, int64_t K, double* out, int num_threads);
@@ -41,6 +49,7 @@ void pose_add(const double* points, int64_t P, const double* R_est, const double
 class PointIndex {
  public:
   static constexpr int kDefaultLeafSize = 32;
+  static constexpr int64_t kGridMinPoses = 16;   // grid = -1: the cell grid from this many poses on
 
   // points [P, 3] float64, P >= 1 (P < 2^31), leaf_size >= 1.  Copies the points.
   PointIndex(const double* points, int64_t P, int leaf_size = kDefaultLeafSize);
@@ -53,9 +62,10 @@ class PointIndex {
   // index into the original points idx [Q] (a point at the minimal distance).
   void nearest(const double* queries, int64_t Q, double* dist, int64_t* idx, int num_threads) const;
 
-  // ADD-S errors of K poses of the indexed model points: out [K].
+  // ADD-S errors of K poses of the indexed model points: out [K].  grid: -1 auto, 0 the tree only, 1 the cell
+  // grid (where it applies); the results agree to rounding.
   void adds(const double* R_est, const double* t_est, const double* R_gt, const double* t_gt, int64_t K,
-            double* out, int num_threads) const;
+            double* out, int num_threads, int grid = -1) const;
 
   // ADD errors of K poses of the indexed model points: out [K] (no index needed; offered for symmetry).
   void add(const double* R_est, const double* t_est, const double* R_gt, const double* t_gt, int64_t K,
@@ -72,7 +82,7 @@ class PointIndex {
   int32_t build(int32_t lo, int32_t hi, std::vector<int32_t>& perm, const double* pts);
   // Sum of the ADD-S distances of one pose over the tree-ordered points [begin, end).
   double adds_range(const double* Re, const double* te, const double* Rg, const double* tg, int mode, double s2,
-                    int32_t begin, int32_t end) const;
+                    int32_t begin, int32_t end, const CellGrid* grid) const;
 
   int64_t P_ = 0;
   int leaf_size_ = kDefaultLeafSize;
@@ -81,12 +91,13 @@ class PointIndex {
   std::vector<int32_t> order_;       // tree position -> original index
 
   friend struct NNSearch;
+  friend struct CellGrid;
   template <int MODE, int W>
   friend struct LaneSearch;
 };
 
 // ADD-S errors of K poses (builds a PointIndex over the points, then PointIndex::adds): out [K].
 void pose_adds(const double* points, int64_t P, const double* R_est, const double* t_est, const double* R_gt,
-               const double* t_gt, int64_t K, double* out, int num_threads);
+               const double* t_gt, int64_t K, double* out, int num_threads, int grid = -1);
 
 }  // namespace pm

@@ -278,6 +278,37 @@ class TestParity:
         if Q:
             np.testing.assert_allclose(np.linalg.norm(pts[i] - q, axis=1), d, rtol=1e-12, atol=1e-12 * scale)
 
+    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(data=st.data(), P=st.integers(1, 600), K=st.integers(1, 5), kind=st.sampled_from(["near", "far", "general"]))
+    def test_cell_grid_is_exact(self, data, P, K, kind):
+        """The cell grid (grid=1; the default from kGridMinPoses poses on) against the tree and BOP's loop."""
+        pts, Re, te, Rg, tg, scale = _inputs(data, P, K, kind)
+        index = _core.core.PointIndex(pts)
+        g, t = index.adds(Re, te, Rg, tg, grid=1), index.adds(Re, te, Rg, tg, grid=0)
+        assert_close(g, adds_ref(pts, Re, te, Rg, tg), scale * 10)
+        np.testing.assert_allclose(g, t, rtol=1e-12, atol=1e-13 * max(1.0, scale))   # the same nearest points
+
+    @pytest.mark.parametrize("case", ["blob", "surface", "flat", "duplicates", "far"])
+    def test_cell_grid_many_poses(self, case):
+        """Enough poses for the grid by default, on shapes that stress its cells: a volume, a thin shell, a planar
+        model, repeated points, estimates far off (most queries outside the grid)."""
+        rng = np.random.default_rng(11)
+        pts, Re, te, Rg, tg = pose_inputs(40, 2000, seed=12)
+        if case == "surface":
+            pts = rng.normal(size=(2000, 3))
+            pts = 60 * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+        elif case == "flat":
+            pts[:, 2] = 0.0
+        elif case == "duplicates":
+            pts = np.repeat(pts[:500], 4, axis=0)
+        elif case == "far":
+            Re = random_rotations(40, 13)
+            te = tg + rng.normal(size=(40, 3)) * 200
+        ref = adds_ref(pts, Re, te, Rg, tg)
+        assert_close(adds(pts, Re, te, Rg, tg, backend="core"), ref, 1000)
+        index = _core.core.PointIndex(pts)
+        np.testing.assert_allclose(index.adds(Re, te, Rg, tg), index.adds(Re, te, Rg, tg, grid=0), rtol=1e-12)
+
     @pytest.mark.parametrize("dtype", [np.float32, np.float64])
     def test_leaf_sizes_agree(self, dtype):
         pts, Re, te, Rg, tg = (a.astype(dtype) for a in pose_inputs(10, 500, seed=2))
@@ -530,4 +561,9 @@ class TestFuzzBindings:
         with pytest.raises(TypeError):
             c.pose_add(pts, Re, te, Rg)
         with pytest.raises(TypeError):
-            c.PointIndex(pts).adds(Re, te, Rg, tg, 1, 2)
+            c.PointIndex(pts).adds(Re, te, Rg, tg, 1, 0, 2)
+        for bad in (2, -2):
+            with pytest.raises(ValueError, match="grid"):
+                c.PointIndex(pts).adds(Re, te, Rg, tg, grid=bad)
+            with pytest.raises(ValueError, match="grid"):
+                c.pose_adds(pts, Re, te, Rg, tg, grid=bad)
