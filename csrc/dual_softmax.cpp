@@ -603,7 +603,9 @@ void match_impl(const T* feat_i, const T* feat_o, const bool* mask_i, const bool
   const int64_t Mp = (M + 15) / 16 * 16;
   const int64_t h_max = stripe_rows(N);
   const int64_t max_stripes = (N + h_max - 1) / h_max;
-  const int64_t q_max = std::min(max_stripes, kMaxChunks);
+  // Chunks per batch: min(stripes of its nv valid rows, kMaxChunks), and fewer valid rows can make more (shorter)
+  // stripes than N rows do (N = 65, nv = 64: 5 stripes of 16 rows, 8 of 8), so size for kMaxChunks.
+  const int64_t q_max = kMaxChunks;
   nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(nt, max_stripes)));
 
   const T thr = static_cast<T>(p.threshold);

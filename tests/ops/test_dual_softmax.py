@@ -210,6 +210,17 @@ class TestDualSoftmaxCardinality:
         # sum_o obj_score = sum of P <= number of rows (each row of P sums to <= 1) and obj_score <= 1
         assert (m.obj_score.sum(1) <= 50 + 1e-3).all() and (m.obj_score <= 1 + 1e-6).all()
 
+    @pytest.mark.parametrize("N, nv", [(65, 64), (65, 33), (130, 100), (1000, 520)])
+    def test_masked_rows_make_more_stripes(self, N, nv):
+        """Fewer valid rows than N can cut into more (shorter) stripes than N rows would: the per-chunk column
+        accumulators must hold them (this once wrote past them)."""
+        g = torch.Generator().manual_seed(N + nv)
+        fi, fo = torch.randn(1, N, 16, generator=g), torch.randn(1, 64, 16, generator=g)
+        mi = torch.zeros(1, N, dtype=torch.bool)
+        mi[0, torch.randperm(N, generator=g)[:nv]] = True
+        for threshold in (0.2, 0.01):
+            _compare(fi, fo, 0.1, threshold, mi, None, "cosine")
+
     def test_masks_zero_scores_and_no_matches(self):
         fi, fo = match_features(3, 20, 30, 8, seed=2)
         mi = torch.ones(3, 20, dtype=torch.bool)
