@@ -155,6 +155,8 @@ struct NNSearch {
 struct CellGrid {
   static constexpr int32_t kCap = 128;
   static constexpr int64_t kMaxCells = int64_t{1} << 22;  // the dense cell table: 16 MB at most
+  static constexpr int64_t kMaxBuilt = int64_t{1} << 18;  // built cells (their lists: <= 128 MB of indices)
+  static constexpr int64_t kMaxStored = int64_t{1} << 23; // candidate coordinates kept: <= 192 MB
   double lo[3] = {0, 0, 0};
   double inv_h = 0.0;
   int64_t n[3] = {0, 0, 0};
@@ -246,6 +248,10 @@ struct CellGrid {
             }
           }
     }
+    if (static_cast<int64_t>(todo.size()) > kMaxBuilt) {  // a huge model: the tree alone
+      id_of.clear();
+      return;
+    }
     const double diag = h * std::sqrt(3.0);
     const double slack = 1e-6 * h + 1e-14 * (cmax + margin + emax);
     const int64_t nb = static_cast<int64_t>(todo.size());
@@ -267,7 +273,7 @@ struct CellGrid {
     }
     start.assign(1, 0);
     for (int64_t k = 0; k < nb; ++k) {
-      if (!ok[k]) {
+      if (!ok[k] || static_cast<int64_t>(x.size() + lists[k].size()) > kMaxStored) {
         id_of[todo[k]] = -1;
         continue;
       }

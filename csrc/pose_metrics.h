@@ -26,7 +26,8 @@
 // over the model's box for the call: each cell keeps every point that can be the nearest neighbour of a query
 // inside it (the points within d_c + the cell's diagonal of its centre, d_c the centre's nearest distance), so a
 // query in a cell scans that short list instead of descending the tree; queries outside the grid, in cells whose
-// list would be long (empty space) or of non-orthogonal estimates take the tree.  Exact either way.
+// list would be long (empty space) or of non-orthogonal estimates take the tree.  Exact either way.  The grid is
+// built per call and bounded (2^18 built cells, 2^23 stored candidates: ~350 MB at most, ~40 MB for 5000 points).
 //
 // Threading: OpenMP over (pose, chunk of points) tasks; partial sums are reduced in a fixed order, so results
 // are bit-identical for every thread count.  Entry points never touch Python objects (callable without the GIL);
