@@ -18,7 +18,10 @@ refine, total) are printed by running this file directly (``--precision fp32,bf1
     python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5] [--precision fp32]
 
 ``--shipped BOP_DIR`` times the shipped weights instead, with the estimator's default settings (those recorded
-with the weights, rotation hypotheses included) on real rendered queries of one object of a benchmark::
+with the weights, rotation hypotheses included; ``--set KEY=VALUE`` changes one for a comparison row) on real
+rendered queries of one object of a benchmark, kernel and pure-torch paths, with the network's stages
+(``backbone``, ``io_layers``, ``matcher``: wall time of those modules, summed over the hypotheses and passes) beside
+the estimator's own (``crop``, ``retrieval_pass1``, ``model``, ``pnp``, ``refine``, ``total``)::
 
     python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10 [--json FILE]
 """
@@ -108,10 +111,50 @@ def _stages(points: int, threads: int, repeats: int, precisions: list[str]) -> N
                   flush=True)
 
 
-def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None) -> list[dict]:
+class _StageClock:
+    """Wall time of the network's parts during the estimates (ms, summed): ``backbone``, ``io_layers`` (the IO-Layers,
+    the first one's cached object side included), ``matcher`` (dual-softmax matching and the pruning scores), by
+    wrapping those modules' calls on this model instance; the rest of ``model`` (position encodings, top-k pruning,
+    gathers) is ``model - backbone - io_layers - matcher``."""
+
+    def __init__(self, model):
+        import time
+
+        self.ms = {"backbone": 0.0, "io_layers": 0.0, "matcher": 0.0}
+
+        def wrap(obj, name, key):
+            f = getattr(obj, name)
+
+            def timed(*a, **k):
+                t0 = time.perf_counter()
+                try:
+                    return f(*a, **k)
+                finally:
+                    self.ms[key] += (time.perf_counter() - t0) * 1e3
+
+            setattr(obj, name, timed)
+
+        wrap(model.backbone, "forward", "backbone")
+        for layer in model.layers:
+            wrap(layer, "forward", "io_layers")
+            if hasattr(layer, "forward_prepared"):
+                wrap(layer, "forward_prepared", "io_layers")
+        wrap(model.coarse_matcher, "forward", "matcher")
+        wrap(model.coarse_matcher, "obj_score", "matcher")
+
+    def take(self) -> dict:
+        out, self.ms = self.ms, dict.fromkeys(self.ms, 0.0)
+        return out
+
+
+STAGES = ("crop", "backbone", "io_layers", "matcher", "retrieval_pass1", "model", "pnp", "refine", "total")
+
+
+def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, settings: dict) -> list[dict]:
     """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
-    hypotheses included) on the first ``queries`` test queries of object ``obj_id`` of a BOP benchmark (e.g. the
-    HOPE one-shot set); the template is built once (or loaded from ``templates``) outside the timing."""
+    hypotheses included; ``settings`` changes some) on the first ``queries`` test queries of object ``obj_id`` of
+    a BOP benchmark (e.g. the HOPE one-shot set); the template is built once (or loaded from ``templates``)
+    outside the timing."""
     import statistics
 
     import torch
@@ -131,24 +174,39 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
             tpl.save(tp)
     test = BopDataset(bop, split="test")
     insts = [i for i in test.instances() if i.obj_id == obj_id][:queries]
+    clock = _StageClock(model)
     out = []
     for use in (True, False):
         model.use_kernels = use
-        est = PoseEstimator(tpl, model=model, use_kernels=use)
+        est = PoseEstimator(tpl, model=model, use_kernels=use, **settings)
         data = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib)) for i in insts]
         est.estimate(*data[0])                            # warm-up (also builds the template's object cache)
-        rows = [est.estimate(*q).timings for q in data]
-        keys = ("crop", "retrieval_pass1", "model", "pnp", "refine", "total")
-        med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in keys}
+        clock.take()
+        rows = []
+        for q in data:
+            r = est.estimate(*q)
+            rows.append({**r.timings, **clock.take()})
+        med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in STAGES}
         c = est.config
-        print(f"| {'kernel' if use else 'torch'} | shipped | {threads} | {tpl.num_points} | {c.crop_size} | "
+        print(f"| {'kernel' if use else 'torch'} | {threads} | {tpl.num_points} | {c.first_pass_points or tpl.num_points} | "
               f"{len(c.rotations)}/{c.rotation_candidates or len(c.rotations)} | {c.retrieval_views} | "
-              + " | ".join(f"{med[k]:.1f}" for k in keys) + " |", flush=True)
+              + " | ".join(f"{med[k]:.1f}" for k in STAGES) + " |", flush=True)
         out.append({"path": "kernel" if use else "torch", "weights_id": wid, "threads": threads,
-                    "points": tpl.num_points, "crop_size": c.crop_size, "rotations": list(c.rotations),
-                    "rotation_candidates": c.rotation_candidates, "retrieval_views": c.retrieval_views,
-                    "queries": len(rows), "median_ms": med})
+                    "points": tpl.num_points, "first_pass_points": c.first_pass_points, "crop_size": c.crop_size,
+                    "rotations": list(c.rotations), "rotation_candidates": c.rotation_candidates,
+                    "retrieval_views": c.retrieval_views, "settings_changed": settings, "queries": len(rows),
+                    "median_ms": med})
     return out
+
+
+def _setting(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of an EstimatorConfig field (rotations: comma-separated degrees)."""
+    k, v = text.split("=", 1)
+    if k == "rotations":
+        return k, tuple(float(x) for x in v.split(","))
+    if k in ("refine", "precision"):
+        return k, v
+    return k, int(v) if v.lstrip("-").isdigit() else float(v)
 
 
 if __name__ == "__main__":
@@ -166,19 +224,26 @@ if __name__ == "__main__":
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--templates", default=None, help="template cache folder (--shipped)")
     ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="--shipped: an estimator setting other than the weights' (e.g. first_pass_points=8192)")
     a = ap.parse_args()
     if a.shipped:
-        print("| path | weights | threads | points | crop | rotations/candidates | retrieval | crop ms | pass 1 | "
-              "model | pnp | refine | total |\n|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+        import os
+
+        settings = dict(_setting(t) for t in a.set)
+        load = os.getloadavg()[0]
+        print("| path | threads | points | pass-1 points | rotations/candidates | retrieval | "
+              + " | ".join(STAGES) + " |\n|---|---:|---:|---:|---|---:|" + "---:|" * len(STAGES))
         rows = [r for t in (int(x) for x in a.threads.split(","))
-                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates)]
+                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, settings)]
         if a.json:
             import json
 
-            from posematcher.ops.cpu import cpu_model_name
+            from posematcher.ops.cpu import cpu_model_name, simd_level
 
             Path(a.json).parent.mkdir(parents=True, exist_ok=True)
             Path(a.json).write_text(json.dumps({"bench": "bm_pipeline --shipped", "cpu": cpu_model_name(),
+                                                "simd": simd_level(), "load_average_at_start": round(load, 2),
                                                 "benchmark": Path(a.shipped).name, "obj_id": a.obj_id,
                                                 "rows": rows}, indent=1) + "\n")
         raise SystemExit(0)

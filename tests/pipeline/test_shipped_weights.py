@@ -10,8 +10,8 @@ import pytest
 from posematcher.pose import weights as W
 
 # ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC (2026-12-17): the shipped weights with their
-# recorded settings 0.75 (6 of 8); the same weights with one rotation hypothesis (settings lost) 0.375; random
-# weights 0 (no match reaches the threshold).  The floor, 4 of 8, leaves two queries of room for BLAS/CPU
+# recorded settings 1.0 (8 of 8; 0.75 with session 3's 8 hypotheses); the same weights with one rotation hypothesis
+# (settings lost) 0.375; random weights 0 (no match reaches the threshold).  The floor, 4 of 8, leaves two queries of room for BLAS/CPU
 # differences and still fails when the settings are dropped.
 FLOOR = 0.5
 
