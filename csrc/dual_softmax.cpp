@@ -26,6 +26,10 @@
 #define PM_DS_POP_OPTIONS 1
 #endif
 
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic ignored "-Wpsabi"  // wide vectors stay inside this file's inlined helpers: no ABI crossing
+#endif
+
 namespace pm {
 namespace {
 
@@ -69,39 +73,55 @@ constexpr int kMaxCand = 64;          // candidate columns per row for the one-p
 constexpr double kCandSlack = 1e-3;   // log-domain margin of the candidate test (absorbs rounding)
 constexpr double kNormEps = 1e-12;    // torch.nn.functional.normalize's eps
 
-// exp(x) with the same operations in scalar and vector code, so an entry's value never depends on its SIMD lane
+#define PM_DS_INLINE inline __attribute__((always_inline))
+
+// n (integral values) as integers: a cast for a scalar, a lane-wise conversion for a vector.
+template <typename XI, typename X>
+PM_DS_INLINE XI to_int(X n) {
+  if constexpr (std::is_arithmetic_v<X>) {
+    return static_cast<XI>(n);
+  } else {
+    return __builtin_convertvector(n, XI);
+  }
+}
+
+// exp(x), one implementation for a scalar X (with its integer XI) and for a vector of them (GCC / Clang vector
+// extensions; Simd below), so a value never depends on whether, or in which lane, it was computed vectorised
 // (argmax ties stay exact ties).  Used with x <= 0; below the smallest normal it returns 0.  float: Cephes expf
 // (~1 ulp); double: degree-13 Taylor on |r| <= ln2/2 (~1-2 ulp).  Needs IEEE arithmetic (no -ffast-math, which
 // would fold the rounding trick away).
-inline float exp_det(float x) {
-  constexpr float lo = -87.33654f, hi = 88.0f;
-  float xc = x < lo ? lo : x;
+template <typename X, typename XI>
+PM_DS_INLINE X exp_f32(X x) {
+  const X lo = X{} + -87.33654f, hi = X{} + 88.0f, zero = X{};
+  X xc = x < lo ? lo : x;
   xc = xc > hi ? hi : xc;
   // Round to nearest by the 1.5 * 2^23 trick (std::floor would be a libm call in the vector loops).
-  const float n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-  float r = xc - n * 0.693359375f;
+  const X n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  X r = xc - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
-  const float z = r * r;
-  float y = 1.9875691500e-4f;
+  const X z = r * r;
+  X y = X{} + 1.9875691500e-4f;
   y = y * r + 1.3981999507e-3f;
   y = y * r + 8.3334519073e-3f;
   y = y * r + 4.1665795894e-2f;
   y = y * r + 1.6666665459e-1f;
   y = y * r + 5.0000001201e-1f;
   y = y * z + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  const float s = __builtin_bit_cast(float, bits);
-  return x < lo ? 0.0f : y * s;
+  const XI bits = (to_int<XI>(n) + 127) << 23;
+  X sc;
+  std::memcpy(&sc, &bits, sizeof(X));
+  return x < lo ? zero : y * sc;
 }
 
-inline double exp_det(double x) {
-  constexpr double lo = -708.3964185322641, hi = 709.0;
-  double xc = x < lo ? lo : x;
+template <typename X, typename XI>
+PM_DS_INLINE X exp_f64(X x) {
+  const X lo = X{} + -708.3964185322641, hi = X{} + 709.0, zero = X{};
+  X xc = x < lo ? lo : x;
   xc = xc > hi ? hi : xc;
-  const double n = (xc * 1.4426950408889634 + 6755399441055744.0) - 6755399441055744.0;
-  double r = xc - n * 6.93147180369123816490e-01;
+  const X n = (xc * 1.4426950408889634 + 6755399441055744.0) - 6755399441055744.0;
+  X r = xc - n * 6.93147180369123816490e-01;
   r = r - n * 1.90821492927058770002e-10;
-  double y = 1.0 / 6227020800.0;
+  X y = X{} + 1.0 / 6227020800.0;
   y = y * r + 1.0 / 479001600.0;
   y = y * r + 1.0 / 39916800.0;
   y = y * r + 1.0 / 3628800.0;
@@ -115,10 +135,14 @@ inline double exp_det(double x) {
   y = y * r + 0.5;
   y = y * r + 1.0;
   y = y * r + 1.0;
-  const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
-  const double s = __builtin_bit_cast(double, bits);
-  return x < lo ? 0.0 : y * s;
+  const XI bits = (to_int<XI>(n) + 1023) << 52;
+  X sc;
+  std::memcpy(&sc, &bits, sizeof(X));
+  return x < lo ? zero : y * sc;
 }
+
+inline float exp_det(float x) { return exp_f32<float, int32_t>(x); }
+inline double exp_det(double x) { return exp_f64<double, int64_t>(x); }
 
 template <typename T>
 constexpr T kNegInf = -std::numeric_limits<T>::infinity();
@@ -128,9 +152,6 @@ constexpr T kNegInf = -std::numeric_limits<T>::infinity();
 // these loops scalar in the parallel region (exp_det's clamps and the argmax selects), ~5x slower than the GEMM.
 // kLanes is a multiple of the vector width on every target, and every entry of S goes through the same vector
 // code (rows are padded to kLanes with -inf), so an entry's value never depends on where it sits.
-#if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC diagnostic ignored "-Wpsabi"  // wide vectors stay inside this file's inlined helpers: no ABI crossing
-#endif
 // -DPM_DS_LANES=16 builds the AVX-512 lane count on any machine (the tests of that path on an AVX2 machine).
 #if defined(PM_DS_LANES)
 constexpr int64_t kLanes = PM_DS_LANES;
@@ -154,7 +175,6 @@ struct Simd<double> {
   typedef int64_t VI __attribute__((vector_size(kLanes * 8)));
 };
 
-#define PM_DS_INLINE inline __attribute__((always_inline))
 template <typename V, typename T>
 PM_DS_INLINE V vload(const T* p) {
   V v;
@@ -183,58 +203,9 @@ PM_DS_INLINE T vsum_lanes(const V& v) {  // pairwise, a fixed order
   return a[0];
 }
 
-// exp_det's operations on a vector (the same constants and steps).
-PM_DS_INLINE Simd<float>::V vexp(Simd<float>::V x) {
-  using V = Simd<float>::V;
-  using VI = Simd<float>::VI;
-  const V lo = vsplat<V>(-87.33654f), hi = vsplat<V>(88.0f);
-  V xc = x < lo ? lo : x;
-  xc = xc > hi ? hi : xc;
-  const V n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-  V r = xc - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
-  const V z = r * r;
-  V y = vsplat<V>(1.9875691500e-4f);
-  y = y * r + 1.3981999507e-3f;
-  y = y * r + 8.3334519073e-3f;
-  y = y * r + 4.1665795894e-2f;
-  y = y * r + 1.6666665459e-1f;
-  y = y * r + 5.0000001201e-1f;
-  y = y * z + r + 1.0f;
-  const VI bits = (__builtin_convertvector(n, VI) + 127) << 23;
-  V sc;
-  std::memcpy(&sc, &bits, sizeof(V));
-  return x < lo ? V{} : y * sc;
-}
-
-PM_DS_INLINE Simd<double>::V vexp(Simd<double>::V x) {
-  using V = Simd<double>::V;
-  using VI = Simd<double>::VI;
-  const V lo = vsplat<V>(-708.3964185322641), hi = vsplat<V>(709.0);
-  V xc = x < lo ? lo : x;
-  xc = xc > hi ? hi : xc;
-  const V n = (xc * 1.4426950408889634 + 6755399441055744.0) - 6755399441055744.0;
-  V r = xc - n * 6.93147180369123816490e-01;
-  r = r - n * 1.90821492927058770002e-10;
-  V y = vsplat<V>(1.0 / 6227020800.0);
-  y = y * r + 1.0 / 479001600.0;
-  y = y * r + 1.0 / 39916800.0;
-  y = y * r + 1.0 / 3628800.0;
-  y = y * r + 1.0 / 362880.0;
-  y = y * r + 1.0 / 40320.0;
-  y = y * r + 1.0 / 5040.0;
-  y = y * r + 1.0 / 720.0;
-  y = y * r + 1.0 / 120.0;
-  y = y * r + 1.0 / 24.0;
-  y = y * r + 1.0 / 6.0;
-  y = y * r + 0.5;
-  y = y * r + 1.0;
-  y = y * r + 1.0;
-  const VI bits = (__builtin_convertvector(n, VI) + 1023) << 52;
-  V sc;
-  std::memcpy(&sc, &bits, sizeof(V));
-  return x < lo ? V{} : y * sc;
-}
+// exp_det on a vector: the same implementation.
+PM_DS_INLINE Simd<float>::V vexp(Simd<float>::V x) { return exp_f32<Simd<float>::V, Simd<float>::VI>(x); }
+PM_DS_INLINE Simd<double>::V vexp(Simd<double>::V x) { return exp_f64<Simd<double>::V, Simd<double>::VI>(x); }
 
 inline int64_t round_lanes(int64_t n) { return (n + kLanes - 1) / kLanes * kLanes; }
 
