@@ -3,6 +3,7 @@
 ``{op, case, threads, kernel_ms, reference_ms, speedup, kernel_peak_mb, reference_peak_mb, max_abs_err}``.
 
     python bench/run_all.py [--quick] [--json FILE] [--only bm_linear_attention,bm_topk_prune] [--threads 1,2]
+                            [--case P5000_]
 """
 from __future__ import annotations
 
@@ -60,6 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the records to this file")
     ap.add_argument("--only", help="comma-separated bench modules (bm_<op>)")
     ap.add_argument("--threads", default="1,2", help="comma-separated thread counts")
+    ap.add_argument("--case", default=None, metavar="TEXT", help="only the cases whose name contains TEXT")
     args = ap.parse_args(argv)
     modules = sorted(p.stem for p in BENCH_DIR.glob("bm_*.py"))
     if args.only:
@@ -70,6 +72,8 @@ def main(argv=None) -> int:
     print(f"# {machine()}", flush=True)
     for mod in modules:
         for case in importlib.import_module(mod).cases(args.quick):
+            if args.case and args.case not in case.name:
+                continue
             for t in threads:
                 rec = run_case(mod, case, t, args.quick)
                 records.append(rec)
