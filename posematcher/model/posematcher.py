@@ -73,6 +73,9 @@ class PoseMatcher(nn.Module):
     * or precomputed ``obj_feat_c [B, M, Cc]``, ``obj_feat_f [B, M, Cf]`` (needed by the fine matcher and the
       refiner), ``obj_pts3d [B, M, 3]``, optional ``obj_mask [B, M]`` bool, and optionally ``obj_cache``: their
       :meth:`encode_object` (eval mode; skips the object side's query-independent work, same outputs).
+    * ``image_feats`` (optional, eval mode, with precomputed ``obj_*``): ``(feat_c [B, Cc, H/8, W/8], feat_f
+      [B, Cf, H/2, W/2])``, the backbone's output for this ``image`` from an earlier forward (its
+      ``backbone_feats``): the backbone is skipped, same outputs (e.g. a second pass over other object points).
     * training options: ``gt_match`` int64 ``[B, Nc]`` (``transformer.prune_keep_gt``, the fine matcher's
       ground-truth padding and ``refiner.pad_gt``), ``gt_visible [B, M]`` (refiner padding);
       ``K [B, 3, 3]``, ``R_init [B, 3, 3]``, ``t_init [B, 3]``: run the 3D refinement in ``forward`` (ignored
@@ -81,7 +84,8 @@ class PoseMatcher(nn.Module):
     Output keys (``Nc = H/8 * W/8``; ``M_L`` points left after pruning; ``Km`` matches; indices into the ``M``
     object points of the input are "original" indices):
 
-    * ``image_size`` ``(H, W)``, ``hw_c`` ``(H/8, W/8)``.
+    * ``image_size`` ``(H, W)``, ``hw_c`` ``(H/8, W/8)``; ``backbone_feats``: ``(feat_c, feat_f)`` of the query
+      (the backbone's output, for ``image_feats`` of a later forward on the same image).
     * ``feat_f`` ``[B, Cf, H/2, W/2]``: the query fine map.  ``obj_feat_f [B, M, Cf]`` (or None),
       ``obj_pts3d [B, M, 3]``, ``obj_mask [B, M]``: the object points as used (for :meth:`refine`).
     * ``feat_c_i [B, Nc, Cc]``, ``feat_c_o [B, M_L, Cc]``: the last layer's image / object features.
@@ -235,6 +239,24 @@ class PoseMatcher(nn.Module):
         if h < 8 or w < 8 or h % 8 or w % 8:
             raise ValueError(f"{key}: expected height and width divisible by 8 (coarse stride), got {h} x {w}")
 
+    def _check_image_feats(self, feats: Any, image: torch.Tensor, has_o: bool) -> tuple:
+        """``image_feats`` = ``(feat_c [B, Cc, H/8, W/8], feat_f [B, Cf, H/2, W/2])`` for ``image`` (eval mode,
+        precomputed object only)."""
+        if self.training or not has_o:
+            raise ValueError("image_feats: only for inference (model.eval()) with precomputed obj_* keys")
+        if not isinstance(feats, (tuple, list)) or len(feats) != 2 or not all(isinstance(f, torch.Tensor)
+                                                                             for f in feats):
+            raise TypeError(f"image_feats: expected (feat_c, feat_f) tensors (a forward's backbone_feats), got "
+                            f"{type(feats).__name__}")
+        B, _, H, W = image.shape
+        b = self.config.backbone
+        for name, f, c, s in (("feat_c", feats[0], b.coarse_dim, 8), ("feat_f", feats[1], b.fine_dim, 2)):
+            want = (B, c, H // s, W // s)
+            if tuple(f.shape) != want:
+                raise ValueError(f"image_feats: expected {name} of shape {list(want)} for an image of "
+                                 f"{list(image.shape)}, got {list(f.shape)}")
+        return tuple(feats)
+
     def _parse(self, data: Any) -> dict:
         if not isinstance(data, Mapping):
             raise TypeError(f"data: expected a dict of tensors (docs/batch_format.md), got {type(data).__name__}")
@@ -250,6 +272,8 @@ class PoseMatcher(nn.Module):
         if data.get("obj_cache") is not None and not has_o:
             raise ValueError("obj_cache: given without the precomputed obj_* keys it was encoded from")
         out: dict[str, Any] = {"image": image}
+        if data.get("image_feats") is not None:
+            out["image_feats"] = self._check_image_feats(data["image_feats"], image, has_o)
         if has_t:
             for k in ("template_images", "template_kpts", "template_pts3d"):
                 if k not in data:
@@ -444,9 +468,12 @@ class PoseMatcher(nn.Module):
             obj_c = s["feat_c"].reshape(B, T * Mt, -1)
             obj_f = s["feat_f"].reshape(B, T * Mt, -1)
         else:
-            if not self.training:  # channels_last convolutions (oneDNN): ~20% faster, the same to rounding
-                image = image.contiguous(memory_format=torch.channels_last)
-            feat_c, feat_f = self.backbone(image)
+            if "image_feats" in inp:
+                feat_c, feat_f = inp["image_feats"]
+            else:
+                if not self.training:  # channels_last convolutions (oneDNN): ~20% faster, the same to rounding
+                    image = image.contiguous(memory_format=torch.channels_last)
+                feat_c, feat_f = self.backbone(image)
             obj_c, obj_f = inp["feat_c_o"], inp["feat_f_o"]
         pts, mask = inp["pts3d"], inp["mask"]
         M = pts.shape[1]
@@ -511,7 +538,7 @@ class PoseMatcher(nn.Module):
         centers = cell_centres(hc, wc, stride, pts.device, torch.float32)  # [Nc, 2]
         match_o = idx[m.batch, m.idx_o]
         out: dict[str, Any] = {
-            "image_size": size, "hw_c": (hc, wc), "feat_f": feat_f, "obj_feat_f": obj_f, "obj_pts3d": pts,
+            "image_size": size, "hw_c": (hc, wc), "backbone_feats": (feat_c, feat_f), "feat_f": feat_f, "obj_feat_f": obj_f, "obj_pts3d": pts,
             "obj_mask": mask, "feat_c_i": x_i, "feat_c_o": x_o, "prune_idx": prune_idx, "kept_idx": idx,
             "kept_mask": m_cur, "obj_score": m.obj_score, "match_batch": m.batch, "match_idx_i": m.idx_i,
             "match_idx_o": match_o, "match_idx_kept": m.idx_o, "match_conf": m.conf,

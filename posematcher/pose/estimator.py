@@ -403,8 +403,10 @@ class PoseEstimator:
         if 0 < cfg.retrieval_views < self.template.num_views:
             tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
             sel = self.retrieve_points(pred, cfg.retrieval_views)
+            feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
             with torch.inference_mode(), self._autocast():
-                pred = self.model({"image": x, **{k: v[:, sel] for k, v in self._obj.items()}})
+                pred = self.model({"image": x, **({"image_feats": feats} if feats is not None else {}),
+                                   **{k: v[:, sel] for k, v in self._obj.items()}})
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
         pts = pred["match_pts3d"].float().numpy().astype(np.float64)

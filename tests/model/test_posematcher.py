@@ -166,6 +166,39 @@ class TestDeterminism:
         for k, v in tensors_of(a).items():
             assert torch.equal(v, b[k]), k
 
+    def test_image_feats_skip_the_backbone(self, monkeypatch):
+        """A forward's backbone_feats given back as image_feats (e.g. a second pass over other object points):
+        the backbone does not run again and every output is the same."""
+        model = tiny().eval()
+        data = precomputed(model, model_batch(B=2))
+        with torch.no_grad():
+            a = model(data)
+            calls = []
+            real = model.backbone.forward
+            monkeypatch.setattr(model.backbone, "forward", lambda x: calls.append(1) or real(x))
+            b = model({**data, "image_feats": a["backbone_feats"]})
+        assert not calls
+        for k, v in tensors_of(a).items():
+            assert torch.equal(v, b[k]), k
+        fc, ff = a["backbone_feats"]
+        assert fc.shape[-2:] == (data["image"].shape[2] // 8, data["image"].shape[3] // 8)
+        assert ff.shape[-2:] == (data["image"].shape[2] // 2, data["image"].shape[3] // 2)
+
+    def test_bad_image_feats(self):
+        model = tiny().eval()
+        batch = model_batch(B=2)
+        data = precomputed(model, batch)
+        with torch.no_grad():
+            fc, ff = model(data)["backbone_feats"]
+            for bad, exc in (((fc[:1], ff), ValueError), ((fc, ff[..., :-2]), ValueError), ((fc,), TypeError),
+                             ("feats", TypeError)):
+                with pytest.raises(exc, match="image_feats"):
+                    model({**data, "image_feats": bad})
+            with pytest.raises(ValueError, match="image_feats"):      # templates: the backbone must run on them
+                model({**batch, "image_feats": (fc, ff)})
+        with pytest.raises(ValueError, match="image_feats"):          # training
+            model.train()({**data, "image_feats": (fc, ff)})
+
     def test_input_not_mutated(self):
         model = tiny()
         batch = model_batch(B=2)

@@ -352,11 +352,12 @@ class TestRetrieval:
         M = template.num_points
         est = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none",
                             first_pass_points=M // 2)
-        sizes, picked = [], {}
+        sizes, feats, picked = [], [], {}
         real_fwd = loose.forward
 
         def fwd(data):
             sizes.append(data["obj_pts3d"].shape[1])
+            feats.append(data.get("image_feats"))
             return real_fwd(data)
 
         monkeypatch.setattr(loose, "forward", fwd)
@@ -386,6 +387,9 @@ class TestRetrieval:
         views = set(template.view_idx[picked["sel"]].tolist())
         assert len(views) == 2 and sizes[1] == int(torch.isin(template.view_idx, torch.tensor(sorted(views))).sum())
         assert res.n_matches > 0 and set(template.view_idx[torch.from_numpy(res.matches["template_idx"])].tolist()) <= views
+        # pass 2 reused pass 1's backbone features (the same tensors): one backbone run for the crop
+        assert feats[0] is None and feats[1] is not None
+        assert all(a is b for a, b in zip(feats[1], picked["pred"]["backbone_feats"]))
         # the subset's cache gives what the uncached forward gives
         nocache = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none",
                                 first_pass_points=M // 2, cache_object=False)
