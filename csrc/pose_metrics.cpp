@@ -386,6 +386,17 @@ struct LaneSearch {
   }
 };
 
+PointIndex::~PointIndex() = default;
+
+const CellGrid* PointIndex::cell_grid(int num_threads) const {
+  std::call_once(grid_once_, [&] {
+    auto g = std::make_unique<CellGrid>();
+    g->build(*this, num_threads);
+    if (!g->empty()) grid_ = std::move(g);
+  });
+  return grid_.get();
+}
+
 PointIndex::PointIndex(const double* pts, int64_t P, int leaf_size) : P_(P), leaf_size_(std::max(1, leaf_size)) {
   std::vector<int32_t> perm(static_cast<size_t>(P));
   std::iota(perm.begin(), perm.end(), 0);
@@ -588,9 +599,7 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
 void PointIndex::adds(const double* R_est, const double* t_est, const double* R_gt, const double* t_gt, int64_t K,
                       double* out, int num_threads, int grid) const {
   if (K <= 0) return;
-  CellGrid cells;
-  if (grid > 0 || (grid < 0 && K >= kGridMinPoses)) cells.build(*this, num_threads);
-  const CellGrid* gp = cells.empty() ? nullptr : &cells;
+  const CellGrid* gp = grid > 0 || (grid < 0 && K >= kGridMinPoses) ? cell_grid(num_threads) : nullptr;
   std::vector<int> mode(static_cast<size_t>(K));
   std::vector<double> s2(static_cast<size_t>(K), 1.0);
   for (int64_t k = 0; k < K; ++k) {

@@ -27,7 +27,7 @@
 // inside it (the points within d_c + the cell's diagonal of its centre, d_c the centre's nearest distance), so a
 // query in a cell scans that short list instead of descending the tree; queries outside the grid, in cells whose
 // list would be long (empty space) or of non-orthogonal estimates take the tree.  Exact either way.  The grid is
-// built per call and bounded (2^18 built cells, 2^23 stored candidates: ~350 MB at most, ~40 MB for 5000 points).
+// built once per index, by the first call that wants it (thread-safe), and bounded (2^18 built cells, 2^23 stored candidates: ~350 MB at most, ~40 MB for 5000 points).
 //
 // Threading: OpenMP over (pose, chunk of points) tasks; partial sums are reduced in a fixed order, so results
 // are bit-identical for every thread count.  Entry points never touch Python objects (callable without the GIL);
@@ -35,6 +35,8 @@
 #pragma once
 
 #include <cstdint>
+#include <memory>
+#include <mutex>
 #include <vector>
 
 namespace pm {
@@ -54,6 +56,9 @@ class PointIndex {
 
   // points [P, 3] float64, P >= 1 (P < 2^31), leaf_size >= 1.  Copies the points.
   PointIndex(const double* points, int64_t P, int leaf_size = kDefaultLeafSize);
+  ~PointIndex();
+  PointIndex(const PointIndex&) = delete;
+  PointIndex& operator=(const PointIndex&) = delete;
 
   int64_t size() const { return P_; }
   // The points in their original order, [P, 3].
@@ -85,7 +90,12 @@ class PointIndex {
   double adds_range(const double* Re, const double* te, const double* Rg, const double* tg, int mode, double s2,
                     int32_t begin, int32_t end, const CellGrid* grid) const;
 
+  // The cell grid, built by the first adds call that wants it and kept (immutable once built).
+  const CellGrid* cell_grid(int num_threads) const;
+
   int64_t P_ = 0;
+  mutable std::once_flag grid_once_;
+  mutable std::unique_ptr<CellGrid> grid_;
   int leaf_size_ = kDefaultLeafSize;
   std::vector<Node> nodes_;          // depth-first order, root first
   std::vector<double> x_, y_, z_;    // points in tree order (structure of arrays)

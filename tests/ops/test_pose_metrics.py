@@ -288,6 +288,17 @@ class TestParity:
         assert_close(g, adds_ref(pts, Re, te, Rg, tg), scale * 10)
         np.testing.assert_allclose(g, t, rtol=1e-12, atol=1e-13 * max(1.0, scale))   # the same nearest points
 
+    def test_cell_grid_is_kept_by_the_index(self):
+        """The index builds its grid once (first call that wants it) and answers later calls, other poses and
+        thread counts, from it: the same values as the tree."""
+        index = _core.core.PointIndex(pose_inputs(1, 3000, seed=21)[0])
+        pts = index.points
+        for seed, threads in ((22, 2), (23, 1), (24, 2)):
+            _, Re, te, Rg, tg = pose_inputs(20, 3000, seed=seed)
+            g = index.adds(Re, te, Rg, tg, num_threads=threads, grid=1)
+            np.testing.assert_allclose(g, index.adds(Re, te, Rg, tg, grid=0), rtol=1e-12)
+            assert_close(g, adds_ref(pts, Re, te, Rg, tg), 1000)
+
     @pytest.mark.parametrize("case", ["blob", "surface", "flat", "duplicates", "far"])
     def test_cell_grid_many_poses(self, case):
         """Enough poses for the grid by default, on shapes that stress its cells: a volume, a thin shell, a planar
