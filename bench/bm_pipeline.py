@@ -200,13 +200,21 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
 
 
 def _setting(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` of an EstimatorConfig field (rotations: comma-separated degrees)."""
+    """``KEY=VALUE`` of an EstimatorConfig field, typed like the field's default (a tuple: comma-separated floats)."""
+    import dataclasses
+
+    from posematcher.pose import EstimatorConfig
+
     k, v = text.split("=", 1)
-    if k == "rotations":
+    default = {f.name: f.default for f in dataclasses.fields(EstimatorConfig)}
+    if k not in default:
+        raise SystemExit(f"--set {k}: not an EstimatorConfig field (expected one of {sorted(default)})")
+    d = default[k]
+    if isinstance(d, tuple):
         return k, tuple(float(x) for x in v.split(","))
-    if k in ("refine", "precision"):
-        return k, v
-    return k, int(v) if v.lstrip("-").isdigit() else float(v)
+    if isinstance(d, bool):
+        return k, v.lower() in ("1", "true", "yes")
+    return k, type(d)(v)
 
 
 if __name__ == "__main__":

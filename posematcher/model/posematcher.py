@@ -538,7 +538,8 @@ class PoseMatcher(nn.Module):
         centers = cell_centres(hc, wc, stride, pts.device, torch.float32)  # [Nc, 2]
         match_o = idx[m.batch, m.idx_o]
         out: dict[str, Any] = {
-            "image_size": size, "hw_c": (hc, wc), "backbone_feats": (feat_c, feat_f), "feat_f": feat_f, "obj_feat_f": obj_f, "obj_pts3d": pts,
+            "image_size": size, "hw_c": (hc, wc), "backbone_feats": (feat_c, feat_f), "feat_f": feat_f,
+            "obj_feat_f": obj_f, "obj_pts3d": pts,
             "obj_mask": mask, "feat_c_i": x_i, "feat_c_o": x_o, "prune_idx": prune_idx, "kept_idx": idx,
             "kept_mask": m_cur, "obj_score": m.obj_score, "match_batch": m.batch, "match_idx_i": m.idx_i,
             "match_idx_o": match_o, "match_idx_kept": m.idx_o, "match_conf": m.conf,

@@ -216,6 +216,11 @@ def zoom_crop(rgb: np.ndarray, K: np.ndarray, bbox, size: int, pad: float):
     return crop_view(rgb, K, box, (size, size))
 
 
+def _crop_tensor(crop: np.ndarray) -> torch.Tensor:
+    """A uint8 ``[S, S, 3]`` crop as the network's float ``[1, 3, S, S]`` image in [0, 1]."""
+    return torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+
+
 def _failure(reason: str, n: int, matches: dict, timings: dict) -> PoseResult:
     return PoseResult(None, None, 0.0, n, matches, timings, reason)
 
@@ -360,7 +365,7 @@ class PoseEstimator:
         """The network on ``crop`` against the template's first-pass points (the whole template, or the
         ``first_pass_points`` subset with view retrieval); ``pred["point_idx"]``: the template indices of the
         points it ran on (absent for the whole template)."""
-        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
+        x = _crop_tensor(crop)
         sub = self._first_pass_subset()
         with torch.inference_mode(), self._autocast():
             if sub is None:
@@ -396,7 +401,6 @@ class PoseEstimator:
         describes."""
         cfg = self.config
         tm: dict[str, float] = {}
-        x = torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
         t0 = time.perf_counter()
         pred = self._first_pass(crop) if pred1 is None else pred1
         sel = None
@@ -404,9 +408,11 @@ class PoseEstimator:
             tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
             sel = self.retrieve_points(pred, cfg.retrieval_views)
             feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
+            data = {"image": _crop_tensor(crop), **{k: v[:, sel] for k, v in self._obj.items()}}
+            if feats is not None:
+                data["image_feats"] = feats
             with torch.inference_mode(), self._autocast():
-                pred = self.model({"image": x, **({"image_feats": feats} if feats is not None else {}),
-                                   **{k: v[:, sel] for k, v in self._obj.items()}})
+                pred = self.model(data)
         use_fine = cfg.refine == "2d"
         kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
         pts = pred["match_pts3d"].float().numpy().astype(np.float64)
