@@ -150,25 +150,28 @@ class _StageClock:
 STAGES = ("crop", "backbone", "io_layers", "matcher", "retrieval_pass1", "model", "pnp", "refine", "total")
 
 
-def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, settings: dict) -> list[dict]:
+def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, settings: dict,
+             template_rotations: tuple[float, ...] | None = None) -> list[dict]:
     """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
     hypotheses included; ``settings`` changes some) on the first ``queries`` test queries of object ``obj_id`` of
-    a BOP benchmark (e.g. the HOPE one-shot set); the template is built once (or loaded from ``templates``)
-    outside the timing."""
+    a BOP benchmark (e.g. the HOPE one-shot set); the template (rotated copies: ``template_rotations``, None =
+    the weights' setting) is built once (or loaded from ``templates``) outside the timing."""
     import statistics
 
     import torch
 
     from posematcher.data.bop import BopDataset
     from posematcher.pose import PoseEstimator, ReferenceViews, Template, build_template
-    from posematcher.pose.weights import load_model
+    from posematcher.pose.weights import inference_settings, load_model
 
     torch.set_num_threads(threads)
     model, wid = load_model(None)
+    rots = [float(a) for a in (template_rotations or inference_settings(model)["template_rotations"])]
     tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
     tpl = Template.load(tp) if tp is not None and tp.is_file() else None
-    if tpl is None or tpl.weights_id != wid:
-        tpl = build_template(ReferenceViews.from_bop(bop, obj_id, "train"), model=model, weights_id=wid)
+    if tpl is None or tpl.weights_id != wid or tpl.meta.get("rotations", [0.0]) != rots:
+        tpl = build_template(ReferenceViews.from_bop(bop, obj_id, "train"), model=model, weights_id=wid,
+                             rotations=rots)
         if tp is not None:
             tp.parent.mkdir(parents=True, exist_ok=True)
             tpl.save(tp)
@@ -192,7 +195,7 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
               f"{len(c.rotations)}/{c.rotation_candidates or len(c.rotations)} | {c.retrieval_views} | "
               + " | ".join(f"{med[k]:.1f}" for k in STAGES) + " |", flush=True)
         out.append({"path": "kernel" if use else "torch", "weights_id": wid, "threads": threads,
-                    "points": tpl.num_points, "first_pass_points": c.first_pass_points, "crop_size": c.crop_size,
+                    "points": tpl.num_points, "template_rotations": rots, "first_pass_points": c.first_pass_points, "crop_size": c.crop_size,
                     "rotations": list(c.rotations), "rotation_candidates": c.rotation_candidates,
                     "retrieval_views": c.retrieval_views, "settings_changed": settings, "queries": len(rows),
                     "median_ms": med})
@@ -232,6 +235,8 @@ if __name__ == "__main__":
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--templates", default=None, help="template cache folder (--shipped)")
     ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
+    ap.add_argument("--template-rotations", default=None, metavar="DEG,DEG,...",
+                    help="--shipped: rotated copies of the reference crops in the template (default: the weights')")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="--shipped: an estimator setting other than the weights' (e.g. first_pass_points=8192)")
     a = ap.parse_args()
@@ -243,7 +248,9 @@ if __name__ == "__main__":
         print("| path | threads | points | pass-1 points | rotations/candidates | retrieval | "
               + " | ".join(STAGES) + " |\n|---|---:|---:|---:|---|---:|" + "---:|" * len(STAGES))
         rows = [r for t in (int(x) for x in a.threads.split(","))
-                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, settings)]
+                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, settings,
+                                  tuple(float(x) for x in a.template_rotations.split(","))
+                                  if a.template_rotations else None)]
         if a.json:
             import json
 

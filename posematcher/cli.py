@@ -289,6 +289,8 @@ def add_build_template(sub) -> None:
                    help="percentage of the views, farthest-point sampled over orientations (default 100)")
     p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="keypoint sampling")
     p.add_argument("--crop", type=int, default=None, help="template crop size (default: the weights' setting)")
+    p.add_argument("--template-rotations", type=_angles, default=None, metavar="DEG,DEG,...",
+                   help="rotated copies of every reference crop, degrees (0 = none; default: the weights' setting)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     _network_flags(p)
@@ -303,6 +305,7 @@ def _run_build_template(args) -> int:
     views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
     tpl = build_template(views, weights=args.weights, max_points=args.points, sampling=args.sampling,
                          view_percent=args.view_percent, crop_size=args.crop, seed=args.seed,
+                         rotations=args.template_rotations,
                          use_kernels=not args.no_kernels,
                          overrides=network_overrides(grayscale=args.grayscale, layer=args.layer) or None,
                          progress=not args.no_progress)
@@ -328,6 +331,12 @@ def _estimator_flags(p) -> None:
     p.add_argument("--first-pass-points", type=int, default=None, metavar="N",
                    help="with view retrieval: the first pass (which ranks the views and hypotheses) on N template "
                         "points strided over the template (0 = all; default: the weights' setting)")
+    p.add_argument("--corr-window", type=int, default=None, metavar="W",
+                   help="0: PnP on the coarse cell centres; odd W >= 3: each coarse keypoint moved to the "
+                        "correlation peak of its template point's fine feature over W x W query pixels "
+                        "(default: the weights' setting)")
+    p.add_argument("--corr-temperature", type=float, default=None, metavar="T",
+                   help="softmax temperature of --corr-window (default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
@@ -441,6 +450,9 @@ def add_evaluate(sub) -> None:
                    help="coarse match confidence threshold in [0, 1) (default: the network's)")
     p.add_argument("--template-crop", type=int, default=None,
                    help="template crop size (default: the weights' setting)")
+    p.add_argument("--template-rotations", type=_angles, default=None, metavar="DEG,DEG,...",
+                   help="rotated copies of every reference crop in the template, degrees (0 = none; default: the "
+                        "weights' setting)")
     p.add_argument("--reproj-px", type=float, default=None, help="PnP RANSAC threshold, crop pixels")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--viz", default=None, metavar="DIR", help="write visualisation PNGs here")
@@ -463,8 +475,10 @@ def _run_evaluate(args) -> int:
                      template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
                      match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
                      precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
+                     template_rotations=args.template_rotations,
                      rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
-                     refine=args.refine, grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
+                     corr_window=args.corr_window, corr_temperature=args.corr_temperature, refine=args.refine,
+                     grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,
                      templates_dir=args.templates)
     evaluate(args.bop, out, cfg, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))

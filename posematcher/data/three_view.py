@@ -47,7 +47,7 @@ from .geometry import (apply_affine, axis_angle, backproject, compose_affine, cr
 __all__ = [
     "ThreeViewConfig", "ThreeViewDataset", "fibonacci_views", "distance_for_span", "sample_positive",
     "sample_negative", "viewpoint_direction", "sample_template_points", "coarse_cell_centres", "query_ground_truth", "refinement_targets",
-    "dzi_box", "crop_view", "photometric", "apply_canonical_change", "mask_to_box",
+    "dzi_box", "crop_view", "roll_crop", "photometric", "apply_canonical_change", "mask_to_box",
 ]
 
 
@@ -237,6 +237,18 @@ def crop_view(rgb: np.ndarray, K: np.ndarray, box: Sequence[float], out_hw: tupl
     A = crop_affine(box, (out_hw[1], out_hw[0]))
     crop = cv2.warpAffine(rgb, A, (out_hw[1], out_hw[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     return crop, crop_K(K, A), A
+
+
+def roll_crop(rgb: np.ndarray, K_crop: np.ndarray, A: np.ndarray, deg: float, out_hw: tuple[int, int]):
+    """The crop ``A`` of ``rgb`` (:func:`crop_view`) turned by ``deg`` about its centre: the view of the crop's
+    camera rolled about its optical axis (:func:`~posematcher.data.geometry.inplane_rotation`), resampled from
+    ``rgb`` in one step.  Returns ``(crop uint8 [H, W, 3], K_rolled, A_rolled (image -> turned crop), Rz)``; a
+    pose ``(R, t)`` of the crop's camera is ``(Rz R, Rz t)`` in the rolled one."""
+    H, W = out_hw
+    Ar, Rz, Kr = inplane_rotation(K_crop, float(deg), ((W - 1) / 2.0, (H - 1) / 2.0))
+    A2 = compose_affine(Ar, A)
+    crop = cv2.warpAffine(rgb, A2, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return crop, Kr, A2, Rz
 
 
 def photometric(img: np.ndarray, rng: np.random.Generator, brightness: float = 0.3, contrast: float = 0.3,
@@ -450,9 +462,7 @@ class ThreeViewDataset(Dataset):
             # roll the query camera about its optical axis: the crop rotated about its centre, the pose and K
             # of that rolled camera (the ground truth below follows the composed affine)
             ang = rng.uniform(-cfg.inplane_rot_deg, cfg.inplane_rot_deg)
-            Ar, Rz, Kq = inplane_rotation(Kq, ang, ((W - 1) / 2.0, (H - 1) / 2.0))
-            A = compose_affine(Ar, A)
-            crop = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            crop, Kq, A, Rz = roll_crop(rgb, Kq, A, ang, (H, W))
             Rq_cam, tq_cam = Rz @ Rq, Rz @ tq_cam
         img = crop.astype(np.float32) / 255.0
         if cfg.augment:

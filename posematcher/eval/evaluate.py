@@ -58,6 +58,7 @@ class EvalConfig:
     template_percent: float = 100.0
     sampling: str = "uniform"
     template_crop: int | None = None
+    template_rotations: tuple[float, ...] | None = None   # rotated copies of the reference crops (build_template)
     prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
     match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's)
     retrieval_views: int | None = None      # > 0: second pass on the best views' points (EstimatorConfig)
@@ -66,6 +67,8 @@ class EvalConfig:
     rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
     rotation_candidates: int | None = None       # hypotheses past the first pass (EstimatorConfig; 0 = all)
     first_pass_points: int | None = None         # template points of the first pass (EstimatorConfig; 0 = all)
+    corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
+    corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None
@@ -105,9 +108,11 @@ class EvalConfig:
         from ..pose.estimator import WEIGHTS_SETTINGS
 
         rec = inference_settings(model)
-        ch = {k: rec[k] for k in ("template_points", "template_crop", *WEIGHTS_SETTINGS) if getattr(self, k) is None}
-        if "rotations" in ch:
-            ch["rotations"] = tuple(float(a) for a in ch["rotations"])
+        ch = {k: rec[k] for k in ("template_points", "template_crop", "template_rotations", *WEIGHTS_SETTINGS)
+              if getattr(self, k) is None}
+        for k in ("rotations", "template_rotations"):
+            if k in ch:
+                ch[k] = tuple(float(a) for a in ch[k])
         return dataclasses.replace(self, **ch)
 
 
@@ -247,13 +252,19 @@ def _template_key(views, cfg: EvalConfig, wid: str | None, crop_pad: float) -> d
     return {"source": views.source, "view_ids": [int(views.view_ids[i])
                                                  for i in select_views_fps(views.R, cfg.template_percent)],
             "weights_id": wid, "max_points": cfg.template_points, "view_percent": float(cfg.template_percent),
-            "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed}
+            "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed,
+            "rotations": [float(a) for a in (cfg.template_rotations if cfg.template_rotations is not None
+                                             else cfg.resolved().template_rotations)]}
+
+
+# metadata fields added after the format's first files, with the value those files had
+_TEMPLATE_KEY_DEFAULTS = {"rotations": [0.0]}
 
 
 def _template_ok(tpl, want: dict) -> bool:
     """Whether ``tpl``'s metadata matches ``want`` (:func:`_template_key`) in every field; a missing field (an
-    older file) never matches."""
-    m = tpl.meta
+    older file) never matches, except those of ``_TEMPLATE_KEY_DEFAULTS``, which take the value they had."""
+    m = {**_TEMPLATE_KEY_DEFAULTS, **tpl.meta}
     return all(k in m and m[k] == v for k, v in want.items())
 
 
@@ -362,6 +373,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                     tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
                                          sampling=cfg.sampling, view_percent=cfg.template_percent,
                                          crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
+                                         rotations=cfg.template_rotations,
                                          progress=progress)
                     tpl.save(tp)
                 ecfg = {**{k: getattr(cfg, k) for k in WEIGHTS_SETTINGS}, "seed": cfg.seed,

@@ -38,8 +38,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, check_K, compose_affine, inplane_rotation
-from ..data.three_view import crop_view, dzi_box
+from ..data.geometry import apply_affine, check_K
+from ..data.three_view import crop_view, dzi_box, roll_crop
 from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
 from .views import check_rgb
@@ -50,7 +50,8 @@ __all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PR
 REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
-WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points")
+WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
+                    "corr_window", "corr_temperature")
 from ..ops.cpu import PRECISIONS, resolve_precision
 
 
@@ -127,6 +128,12 @@ class EstimatorConfig:
             views, and the rotation hypotheses) on ``n`` template points evenly strided over the template's
             order (every view keeps its share), with an object cache of its own; the second pass still matches
             the retrieved views' full points.  0 (default) or ``n >=`` the template's points: the whole template.
+        corr_window: 0 (default, the paper): PnP on the coarse cell centres (or the 2D fine matcher's keypoints).
+            An odd ``w >= 3``: each coarse keypoint moves to the soft-argmax of the cosine similarity between its
+            template point's fine feature and the query's fine map over ``w x w`` pixels around the cell centre
+            (:func:`~posematcher.model.correlation_refine`; no trained fine matcher needed).  Not with
+            ``refine="2d"``.
+        corr_temperature: the softmax temperature of ``corr_window`` (> 0).
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -141,6 +148,8 @@ class EstimatorConfig:
     rotations: tuple[float, ...] = (0.0,)
     rotation_candidates: int = 0
     first_pass_points: int = 0
+    corr_window: int = 0
+    corr_temperature: float = 0.1
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -178,6 +187,15 @@ class EstimatorConfig:
                 or self.first_pass_points < 0:
             raise ValueError(f"first_pass_points: expected an int >= 0 (0 = the whole template), got "
                              f"{self.first_pass_points!r}")
+        w = self.corr_window
+        if isinstance(w, bool) or not isinstance(w, int) or w < 0 or (w > 0 and (w < 3 or w % 2 == 0)):
+            raise ValueError(f"corr_window: expected 0 (off) or an odd int >= 3, got {w!r}")
+        if w and self.refine == "2d":
+            raise ValueError("corr_window: the correlation refinement replaces the 2D fine matcher's keypoints; "
+                             "use one of corr_window > 0 and refine='2d'")
+        if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
+                and self.corr_temperature > 0):
+            raise ValueError(f"corr_temperature: expected a number > 0, got {self.corr_temperature!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -262,7 +280,7 @@ class PoseEstimator:
                  *, model=None, config: EstimatorConfig | None = None,
                  overrides: Mapping[str, Mapping[str, Any]] | None = None, **config_kw) -> None:
         from ..model import PoseMatcher
-        from .weights import apply_overrides, load_model
+        from .weights import load_model, resolve_weights
 
         if isinstance(template, (str, Path)):
             template = Template.load(template)
@@ -273,8 +291,11 @@ class PoseEstimator:
         self.template = template
         tcfg = template.model_config
         if model is None:
-            cfg = apply_overrides(tcfg, overrides)
-            model, wid = load_model(weights, use_kernels=use_kernels, config=cfg)
+            # a weights file gives the network config (its inference fields, e.g. the match threshold, as
+            # recorded with it); random weights take the template's
+            path = resolve_weights(weights)
+            model, wid = load_model(path if path is not None else "random", use_kernels=use_kernels,
+                                    config=None if path is not None else tcfg, overrides=overrides)
             if template.weights_id and wid != template.weights_id:
                 raise ValueError(f"weights: the template was built with weights {template.weights_id!r}, but this "
                                  f"estimator loads {wid!r}; rebuild the template with the same weights")
@@ -297,6 +318,10 @@ class PoseEstimator:
                              "overrides={'fine': {'enabled': True}}; trained weights must have it)")
         if config.refine == "3d" and model.refiner is None:
             raise ValueError("refine: '3d' needs the 3D refiner (network config refiner.enabled = True)")
+        n_roll = self._n_rolls
+        if n_roll < 1 or template.num_views % n_roll:
+            raise ValueError(f"template: its metadata names {n_roll} rotations, but its {template.num_views} views "
+                             f"are not a whole number of copies")
         self.model = model.eval()
         self._obj = template.to_batch()
         self._cache: dict | None = None
@@ -325,34 +350,43 @@ class PoseEstimator:
                 hyps.append((0.0, crop, Kc, A, None))
                 continue
             t0 = time.perf_counter()
-            Ar, Rz, Kr = inplane_rotation(Kc, float(deg), ((S - 1) / 2.0, (S - 1) / 2.0))
-            Arot = compose_affine(Ar, A)
-            import cv2
-
-            crop_r = cv2.warpAffine(rgb, Arot, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            crop_r, Kr, Arot, Rz = roll_crop(rgb, Kc, A, float(deg), (S, S))
             hyps.append((float(deg), crop_r, Kr, Arot, Rz))
             tm["crop"] += (time.perf_counter() - t0) * 1e3
         first: list = [None] * len(hyps)
-        retrieval = 0 < cfg.retrieval_views < self.template.num_views
-        n_cand = len(hyps) if cfg.rotation_candidates == 0 else min(cfg.rotation_candidates, len(hyps))
-        if retrieval and n_cand < len(hyps):
-            # the first (whole-template) pass of every hypothesis; the second pass, PnP and refinement only for
-            # the n_cand with the best retrieval score (summed score of the k best views)
+        k = cfg.retrieval_views
+        retrieval = 0 < k < self.template.num_views
+        n_roll = self._n_rolls
+        # (query hypothesis, template roll): the candidates of the second pass; roll None = any view
+        jobs: list[tuple[int, int | None]] = [(j, None) for j in range(len(hyps))]
+        n_pairs = len(hyps) * n_roll
+        n_cand = n_pairs if cfg.rotation_candidates == 0 else min(cfg.rotation_candidates, n_pairs)
+        if retrieval and (n_cand < len(hyps) or n_roll > 1):
+            # the first pass of every hypothesis; the second pass, PnP and refinement only for the n_cand
+            # candidates with the best retrieval score (summed score of the k best views; with rotated copies
+            # in the template, of the k best views of one roll: a candidate is a query rotation and a roll)
             t0 = time.perf_counter()
-            score = []
+            cands = []
             for j, h in enumerate(hyps):
                 first[j] = self._first_pass(h[1])
-                score.append(float(torch.topk(self.view_scores(first[j]), cfg.retrieval_views).values.sum()))
-            keep = sorted(np.argsort(-np.asarray(score), kind="stable")[:n_cand].tolist())
-            hyps, first = [hyps[j] for j in keep], [first[j] for j in keep]
+                s = self.view_scores(first[j])
+                if n_roll == 1:
+                    cands.append((float(torch.topk(s, k).values.sum()), j, None))
+                    continue
+                sr = s.view(-1, n_roll)
+                for r in range(n_roll):
+                    cands.append((float(torch.topk(sr[:, r], min(k, sr.shape[0])).values.sum()), j, r))
+            keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
+            jobs = [(cands[i][1], cands[i][2]) for i in keep]
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
         best = None
-        for (deg, c, Kh, Ah, Rz), p1 in zip(hyps, first):
-            res = self._estimate_crop(c, Kh, Ah, p1)
+        for j, roll in jobs:
+            deg, c, Kh, Ah, Rz = hyps[j]
+            res = self._estimate_crop(c, Kh, Ah, first[j], roll)
             if Rz is not None:
                 res = _roll_back(res, Rz, deg)
-            for k, v in res.timings.items():
-                tm[k] = tm.get(k, 0.0) + v
+            for key, v in res.timings.items():
+                tm[key] = tm.get(key, 0.0) + v
             if best is None or _rank(res) > _rank(best):
                 best = res
         best.timings.clear()
@@ -394,11 +428,11 @@ class PoseEstimator:
             self._sub = (idx, obj, cache)
         return self._sub
 
-    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None
-                       ) -> PoseResult:
+    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None,
+                       roll: int | None = None) -> PoseResult:
         """Network, PnP and refinement on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop
-        affine ``A``; ``pred1``: its first pass when already run); the pose is that of the camera ``K_crop``
-        describes."""
+        affine ``A``; ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template
+        roll only); the pose is that of the camera ``K_crop`` describes."""
         cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -406,7 +440,8 @@ class PoseEstimator:
         sel = None
         if 0 < cfg.retrieval_views < self.template.num_views:
             tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
-            sel = self.retrieve_points(pred, cfg.retrieval_views)
+            sel = self.retrieve_points(pred, cfg.retrieval_views) if roll is None else \
+                self.retrieve_points(pred, cfg.retrieval_views, roll)
             feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
             data = {"image": _crop_tensor(crop), **{k: v[:, sel] for k, v in self._obj.items()}}
             if feats is not None:
@@ -414,7 +449,14 @@ class PoseEstimator:
             with torch.inference_mode(), self._autocast():
                 pred = self.model(data)
         use_fine = cfg.refine == "2d"
-        kp_c = (pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]).float().numpy().astype(np.float64)
+        kp_t = pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]
+        if cfg.corr_window and kp_t.shape[0]:
+            from ..model import correlation_refine
+
+            kp_t, _ = correlation_refine(pred["feat_f"], pred["image_size"], kp_t,
+                                         pred["obj_feat_f"][pred["match_batch"], pred["match_idx_o"]],
+                                         cfg.corr_window, 1.0, cfg.corr_temperature)
+        kp_c = kp_t.float().numpy().astype(np.float64)
         pts = pred["match_pts3d"].float().numpy().astype(np.float64)
         conf = pred["match_conf"].float().numpy().astype(np.float64)
         tidx = pred["match_idx_o"]
@@ -432,11 +474,24 @@ class PoseEstimator:
         score = pred["obj_score"][0].float() * pred["kept_mask"][0].float()
         return torch.zeros(self.template.num_views).index_add_(0, v, score)
 
-    def retrieve_points(self, pred: dict, k: int) -> torch.Tensor:
+    def retrieve_points(self, pred: dict, k: int, roll: int | None = None) -> torch.Tensor:
         """int64 indices (ascending) of the template points of the ``k`` views with the best
-        :meth:`view_scores`."""
-        top = torch.topk(self.view_scores(pred), k).indices
+        :meth:`view_scores` (``roll``: among the views of that rotated copy of the template only)."""
+        s = self.view_scores(pred)
+        if roll is None:
+            top = torch.topk(s, k).indices
+        else:
+            n = self._n_rolls
+            if not 0 <= roll < n:
+                raise ValueError(f"roll: expected an index in [0, {n}) of the template's rotations, got {roll!r}")
+            sr = s.view(-1, n)[:, roll]
+            top = torch.topk(sr, min(k, sr.shape[0])).indices * n + roll
         return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
+
+    @property
+    def _n_rolls(self) -> int:
+        """The template's rotated copies (1: none); template view ``j`` is at roll ``j % n``."""
+        return len(self.template.meta.get("rotations", [0.0]))
 
     def _autocast(self):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=resolve_precision(self.config.precision) == "bf16")

@@ -6,6 +6,13 @@ even coverage), their coarse and fine backbone features are sampled by
 :meth:`PoseMatcher.extract_template_features`, and the pixels are back-projected with the depth into the object
 frame.  Up to ``max_points`` (16k, as the paper) points are spread evenly over the views.
 
+Rotated copies (``rotations``, an extension for queries at any roll): each reference crop is also turned about
+its centre by each angle -- the view of the reference camera rolled about its optical axis -- and its keypoints'
+features are sampled again there.  Each copy is a template view of its own (``view_R = Rz R``, ``view_t = Rz t``,
+the rolled crop's ``K``; template view ``j`` is source view ``j // n`` at ``rotations[j % n]``), with the same 3D
+points, so ``M`` and ``V`` grow ``n``-fold and view retrieval picks views and rolls at once with one backbone
+pass of the query.
+
 On disk: one safetensors file with ``feat_c [M, Cc]``, ``feat_f [M, Cf]``, ``pts3d [M, 3]`` (mm, object frame),
 ``kpts2d [M, 2]`` (pixels in the view's crop), ``view_idx [M]`` (int64), ``view_R [V, 3, 3]``, ``view_t [V, 3]``,
 ``view_K [V, 3, 3]`` (crop intrinsics), and the metadata JSON under the header key ``posematcher_template``
@@ -32,8 +39,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, backproject, to_object
-from ..data.three_view import crop_view, dzi_box, mask_to_box
+from ..data.geometry import apply_affine, backproject, rot_z, to_object
+from ..data.three_view import crop_view, dzi_box, mask_to_box, roll_crop
 from .views import ReferenceViews, View, select_views_fps
 
 __all__ = ["Template", "build_template", "sample_keypoints", "farthest_point_sampling_2d", "TEMPLATE_VERSION",
@@ -149,7 +156,11 @@ class Template:
     # ---- subsets -----------------------------------------------------------------------------------------
     def subset_views(self, percent: float) -> "Template":
         """The points of ``percent`` % of the views, chosen by farthest-point sampling over orientations (views
-        renumbered; fewer points: to keep the point budget, build with ``view_percent`` instead)."""
+        renumbered; fewer points: to keep the point budget, build with ``view_percent`` instead).  Not for a
+        template with rotated copies (build it with ``view_percent``)."""
+        if len(self.meta.get("rotations", [0.0])) > 1:
+            raise ValueError(f"percent: subset_views of a template with rotated copies "
+                             f"({self.meta['rotations']}) is not supported; build it with view_percent instead")
         keep = select_views_fps(self.view_R.double().numpy(), percent)
         remap = torch.full((self.num_views,), -1, dtype=torch.int64)
         remap[torch.from_numpy(keep)] = torch.arange(len(keep))
@@ -223,7 +234,8 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
                    max_points: int | None = None, sampling: str = "uniform", view_percent: float = 100.0,
                    crop_size: int | None = None, crop_pad: float | None = None, batch_size: int = 8, seed: int = 0,
                    use_kernels: bool = True, overrides: Mapping[str, Mapping[str, Any]] | None = None,
-                   progress: bool = False, weights_id: str | None = None) -> Template:
+                   progress: bool = False, weights_id: str | None = None,
+                   rotations: tuple[float, ...] | list[float] | None = None) -> Template:
     """Builds a :class:`Template` from posed reference views.
 
     Args:
@@ -239,7 +251,10 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         view_percent: use this percentage of the views, chosen by farthest-point sampling over orientations
             (the paper's template-count ablation); the budget is spread over the chosen views.
         crop_size: side of the square template crop (multiple of 8).  crop_pad: crop = mask box x this.
-        batch_size: views per backbone call.  seed: the keypoint sampling's seed.  progress: a progress bar.
+        batch_size: crops per backbone call.  seed: the keypoint sampling's seed.  progress: a progress bar.
+        rotations: in-plane rotations of each reference crop, degrees (module docstring; ``(0.0,)``: none, the
+            paper; None: the weights' ``template_rotations``).  Keypoints a turned crop cuts off are left out
+            of that copy.
     """
     from ..model import PoseMatcher
     from .weights import inference_settings, load_model
@@ -256,6 +271,7 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
     max_points = rec["template_points"] if max_points is None else max_points
     crop_size = rec["template_crop"] if crop_size is None else crop_size
     crop_pad = rec["template_crop_pad"] if crop_pad is None else crop_pad
+    rotations = rec["template_rotations"] if rotations is None else rotations
     if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 1:
         raise ValueError(f"max_points: expected an int >= 1, got {max_points!r}")
     if sampling not in SAMPLINGS:
@@ -264,6 +280,13 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         raise ValueError(f"crop_size: expected a positive multiple of 8, got {crop_size!r}")
     if not crop_pad > 0:
         raise ValueError(f"crop_pad: expected > 0, got {crop_pad!r}")
+    rots = tuple(rotations) if isinstance(rotations, (list, tuple, np.ndarray)) else None
+    if not rots or not all(isinstance(a, (int, float, np.floating)) and not isinstance(a, bool) and np.isfinite(a)
+                           for a in rots) or len(set(float(a) % 360.0 for a in rots)) != len(rots):
+        raise ValueError(f"rotations: expected a non-empty sequence of distinct finite angles in degrees, got "
+                         f"{rotations!r}")
+    rots = tuple(float(a) for a in rots)
+    n_rot = len(rots)
     was_training = model.training
     model.eval()
     t0 = time.perf_counter()
@@ -272,31 +295,37 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
     budget = _split_budget(max_points, len(sub))
     rng = np.random.default_rng(int(seed))
     S = crop_size
-    fc, ff, p3, k2, vi, Ks = [], [], [], [], [], []
+    fc, ff, p3, k2, vi, Ks, Rs, ts = [], [], [], [], [], [], [], []
     from tqdm import tqdm
 
+    step = max(1, batch_size // n_rot)
     bar = tqdm(total=len(sub), desc="template", unit="view", disable=not progress, dynamic_ncols=True)
     try:
-        for b0 in range(0, len(sub), batch_size):
+        for b0 in range(0, len(sub), step):
             imgs, kps, pts, idx = [], [], [], []
-            for i in range(b0, min(len(sub), b0 + batch_size)):
-                if budget[i] == 0:
-                    Ks.append(np.eye(3))
-                    continue
+            for i in range(b0, min(len(sub), b0 + step)):
                 v = sub[i]
-                if not v.mask.any():
-                    Ks.append(np.eye(3))
+                if budget[i] == 0 or not v.mask.any():
+                    for deg in rots:
+                        Rz = rot_z(deg)
+                        Ks.append(np.eye(3)), Rs.append(Rz @ v.R), ts.append(Rz @ v.t)
                     continue
                 uv, xyz = sample_keypoints(v, budget[i], sampling, rng)
                 box = dzi_box(mask_to_box(v.mask), (S, S), None, pad=crop_pad)
                 crop, Kc, A = crop_view(v.rgb, v.K, box, (S, S))
-                Ks.append(Kc)
-                if len(uv) == 0:
-                    continue
-                imgs.append(crop)
-                kps.append(apply_affine(A, uv))
-                pts.append(xyz)
-                idx.append(i)
+                for r, deg in enumerate(rots):
+                    crop_r, Kr, Ar, Rz = (crop, Kc, A, np.eye(3)) if deg % 360.0 == 0.0 else \
+                        roll_crop(v.rgb, Kc, A, deg, (S, S))
+                    Ks.append(Kr), Rs.append(Rz @ v.R), ts.append(Rz @ v.t)
+                    kp = apply_affine(Ar, uv) if len(uv) else np.zeros((0, 2))
+                    # the plain crop holds its mask box; a turned one may cut keypoints off at its corners
+                    inside = ((kp >= -0.5) & (kp <= S - 0.5)).all(1) if deg % 360.0 else np.ones(len(kp), bool)
+                    if not inside.any():
+                        continue
+                    imgs.append(crop_r)
+                    kps.append(kp[inside])
+                    pts.append(xyz[inside])
+                    idx.append(i * n_rot + r)
             if imgs:
                 P = max(len(k) for k in kps)
                 kp = np.zeros((len(kps), P, 2), np.float32)
@@ -312,7 +341,7 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
                     k2.append(torch.from_numpy(kps[j]).float())
                     p3.append(torch.from_numpy(pts[j]).float())
                     vi.append(torch.full((n,), idx[j], dtype=torch.int64))
-            bar.update(min(len(sub), b0 + batch_size) - b0)
+            bar.update(min(len(sub), b0 + step) - b0)
     finally:
         bar.close()
         model.train(was_training)
@@ -324,9 +353,9 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         "symmetric": views.symmetric, "weights_id": weights_id, "model_config": model.config.to_dict(),
         "crop_size": S, "crop_pad": float(crop_pad), "sampling": sampling, "max_points": int(max_points),
         "view_percent": float(view_percent), "view_ids": [int(x) for x in sub.view_ids],
-        "n_views_available": len(views), "seed": int(seed), "source": views.source,
+        "n_views_available": len(views), "seed": int(seed), "source": views.source, "rotations": list(rots),
         "seconds": round(time.perf_counter() - t0, 2),
     }
     return Template(torch.cat(fc), torch.cat(ff), torch.cat(p3), torch.cat(k2), torch.cat(vi),
-                    torch.from_numpy(np.stack(sub.R)).float(), torch.from_numpy(np.stack(sub.t)).float(),
+                    torch.from_numpy(np.stack(Rs)).float(), torch.from_numpy(np.stack(ts)).float(),
                     torch.from_numpy(np.stack(Ks)).float(), meta)

@@ -10,8 +10,10 @@
 
 The random initialisation is seeded (``seed``, default 0) inside :func:`torch.random.fork_rng`, so a template
 built with random weights and an estimator created later get identical networks, and the global torch RNG is
-untouched.  :func:`weights_id` names the weights (``sha256:<16 hex>`` of the file, or ``random:<preset>:<seed>``);
-a :class:`~posematcher.pose.Template` records it, and the estimator refuses a template built with other weights.
+untouched.  :func:`weights_id` names the weights (``sha256:<16 hex>`` of the file's tensors -- names, dtypes,
+shapes and data, not its metadata, so recording other inference settings keeps it -- or
+``random:<preset>:<seed>``); a :class:`~posematcher.pose.Template` records it, and the estimator refuses a template
+built with other weights.
 
 Example:
     >>> model, wid = load_model("random", preset="cpu_small")
@@ -55,9 +57,12 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
     "rotation_candidates": 0,    # EstimatorConfig.rotation_candidates
     "first_pass_points": 0,      # EstimatorConfig.first_pass_points (0 = the whole template)
+    "corr_window": 0,            # EstimatorConfig.corr_window (0 = PnP on the coarse cell centres)
+    "corr_temperature": 0.1,     # EstimatorConfig.corr_temperature
     "template_crop": 256,        # reference crop side (build_template's crop_size)
     "template_crop_pad": 1.2,    # build_template's crop_pad
     "template_points": 16384,    # build_template's max_points
+    "template_rotations": (0.0,),  # build_template's rotations (rotated copies of the reference crops)
 }
 
 
@@ -92,17 +97,34 @@ def resolve_weights(weights: str | Path | None) -> Path | None:
     return p
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
+def _tensors_sha256(path: Path) -> str:
+    """sha256 of a safetensors file without its ``__metadata__``: the tensor index (names, dtypes, shapes,
+    offsets; canonical JSON) and the data buffer (the format: 8-byte little-endian header length, JSON header,
+    data)."""
+    import json
+
     with open(path, "rb") as fh:
+        head = fh.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else -1
+        try:
+            if not 0 < n < 1 << 30:
+                raise ValueError("bad header length")
+            header = json.loads(fh.read(n))
+            if not isinstance(header, dict):
+                raise ValueError("header is not an object")
+        except ValueError as exc:
+            raise ValueError(f"weights: {str(path)!r} is not a readable safetensors file ({exc})") from None
+        header.pop("__metadata__", None)
+        h = hashlib.sha256(json.dumps(header, sort_keys=True, separators=(",", ":")).encode())
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
 
 
 def weights_id(path: Path | None, preset: str = "cpu_small", seed: int = 0) -> str:
-    """``sha256:<first 16 hex digits>`` of a weights file, or ``random:<preset>:<seed>``."""
-    return f"random:{preset}:{int(seed)}" if path is None else f"sha256:{_sha256(Path(path))[:16]}"
+    """``sha256:<first 16 hex digits>`` of a weights file's tensors (:func:`_tensors_sha256`: its metadata --
+    network config, recorded inference settings -- left out), or ``random:<preset>:<seed>``."""
+    return f"random:{preset}:{int(seed)}" if path is None else f"sha256:{_tensors_sha256(Path(path))[:16]}"
 
 
 def config_of_weights(path: Path):
@@ -223,7 +245,8 @@ def record_inference_settings(src: str | Path, dst: str | Path, settings: Mappin
     """Writes a copy of the weights file ``src`` to ``dst`` with ``settings`` (keys of
     :data:`INFERENCE_DEFAULTS`, merged over the ones ``src`` records) as its inference settings and, when given,
     ``match_threshold`` as the network config's coarse threshold (an inference field).  The tensors are
-    unchanged; the weights id (the file's hash) changes, so templates must be rebuilt."""
+    unchanged, and so is :func:`weights_id`: templates built with ``src`` stay valid (unless the new settings
+    change how a template is built: ``template_*``)."""
     import json
 
     from safetensors.torch import load_file, save_file

@@ -116,9 +116,25 @@ class TestPoseMatcher:
         cfg = EvalConfig(method="sift", template_points=128, template_crop=64, template_percent=50)
         k = _template_key(views, cfg, "sha256:abc", 1.2)
         assert set(k) == {"source", "view_ids", "weights_id", "max_points", "view_percent", "sampling", "crop_size",
-                          "crop_pad", "seed"}
+                          "crop_pad", "seed", "rotations"}
         assert k["source"]["dataset"] == str(tiny_bop.resolve()) and len(k["view_ids"]) == 15
-        assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64
+        assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64 and k["rotations"] == [0.0]
+        rot = _template_key(views, dataclasses.replace(cfg, template_rotations=(0.0, 90.0)), "sha256:abc", 1.2)
+        assert rot["rotations"] == [0.0, 90.0]
+
+    def test_template_rotations_in_the_cache_key(self):
+        """A template file from before rotated copies (no "rotations" field) is the plain template: it matches
+        the key without copies and never one with copies; a file with copies matches only its own angles."""
+        from types import SimpleNamespace
+
+        from posematcher.eval.evaluate import _template_ok
+
+        want = {"max_points": 128, "rotations": [0.0]}
+        old = SimpleNamespace(meta={"max_points": 128})
+        assert _template_ok(old, want) and not _template_ok(old, {**want, "rotations": [0.0, 90.0]})
+        new = SimpleNamespace(meta={"max_points": 128, "rotations": [0.0, 90.0]})
+        assert _template_ok(new, {**want, "rotations": [0.0, 90.0]}) and not _template_ok(new, want)
+        assert not _template_ok(SimpleNamespace(meta={"rotations": [0.0]}), want)   # max_points missing
 
     def test_match_threshold_overrides_the_network(self, tiny_bop, tiny_weights, tmp_path):
         cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=1,

@@ -6,7 +6,7 @@ import torch
 from posematcher import ops
 from posematcher.grid import cell_centres
 from posematcher.model import (CoarseMatcher, FineMatcher, IOLayer, OnePoseLayer, PositionEncoding3D,
-                               PositionEncodingSine2D, ResNetFPN)
+                               PositionEncodingSine2D, ResNetFPN, correlation_refine)
 from posematcher.model._utils import (run_fp32, sample_points, sample_windows,
                                       spatial_expectation)
 from tests.tolerance import assert_close_scaled
@@ -279,3 +279,56 @@ class TestFineMatcher:
         out = fm(torch.randn(1, 16, 8, 8), (16, 16), e, torch.zeros(0, 2), torch.zeros(0, 16), torch.zeros(0, 32),
                  torch.zeros(0, 32))
         assert out["expec"].shape == (0, 3) and out["kpts"].shape == (0, 2)
+
+
+class TestCorrelationRefine:
+    """posematcher.model.correlation_refine: the soft-argmax of a template feature over the query's fine map."""
+
+    @staticmethod
+    def _map_with_peaks(peaks, C=16, size=64, seed=0):
+        """A fine map (stride 2 of a ``size`` crop) of weak noise with one distinct feature at each peak pixel
+        (crop pixels; bilinear sampling makes the fine cell centred nearest to it the maximum)."""
+        g = torch.Generator().manual_seed(seed)
+        fmap = 0.05 * torch.randn(1, C, size // 2, size // 2, generator=g)
+        feats = torch.nn.functional.normalize(torch.randn(len(peaks), C, generator=g), dim=-1)
+        for (u, v), f in zip(peaks, feats):
+            j, i = int(round((u - 0.5) / 2)), int(round((v - 0.5) / 2))   # fine cell centred at 2j + 0.5
+            fmap[0, :, i, j] = f * 4
+        return fmap, feats
+
+    def test_moves_to_the_peak(self):
+        """Cell centres 2-3 px from the feature's pixel: the refined keypoints land within 1 px of it, closer
+        than the centres were; the spread is small where the peak is sharp."""
+        peaks = [(20.5, 30.5), (40.5, 12.5), (50.5, 50.5)]
+        fmap, feats = self._map_with_peaks(peaks)
+        centers = torch.tensor([[19.5 + 3, 27.5 + 0], [43.5 - 1, 11.5 + 3], [51.5 - 3, 51.5 - 1]])
+        kp, std = correlation_refine(fmap, (64, 64), centers, feats, window=9, temperature=0.02)
+        want = torch.tensor(peaks)
+        err_new = (kp - want).norm(dim=1)
+        assert (err_new < 1.0).all(), err_new
+        assert (err_new < (centers - want).norm(dim=1)).all()
+        assert kp.shape == (3, 2) and std.shape == (3,) and (std >= 0).all()
+
+    def test_stays_in_the_window_and_flat_map_stays_put(self):
+        """A constant map: the heatmap is flat, the expectation is the window's centre (no move); the output
+        never leaves the window."""
+        fmap = torch.ones(1, 8, 16, 16)
+        c = torch.tensor([[10.0, 12.0], [3.5, 27.0]])
+        kp, std = correlation_refine(fmap, (32, 32), c, torch.ones(2, 8), window=5, step_px=1.0)
+        assert torch.allclose(kp[0], c[0], atol=1e-5)
+        assert ((kp - c).abs() <= 2.0 + 1e-5).all() and (std > 0).all()
+
+    def test_empty(self):
+        kp, std = correlation_refine(torch.randn(1, 4, 8, 8), (16, 16), torch.zeros(0, 2), torch.zeros(0, 4))
+        assert kp.shape == (0, 2) and std.shape == (0,)
+
+    @pytest.mark.parametrize("kw,match", [
+        ({"feat_f": torch.randn(2, 4, 8, 8)}, "feat_f"), ({"feat_f": torch.randn(4, 8, 8)}, "feat_f"),
+        ({"centers": torch.zeros(3)}, "centers"), ({"obj_feat": torch.zeros(2, 5)}, "obj_feat"),
+        ({"window": 4}, "window"), ({"window": 1}, "window"), ({"window": True}, "window"),
+        ({"step_px": 0.0}, "step_px"), ({"temperature": 0}, "temperature")])
+    def test_bad_input(self, kw, match):
+        args = {"feat_f": torch.randn(1, 4, 8, 8), "size": (16, 16), "centers": torch.zeros(2, 2),
+                "obj_feat": torch.zeros(2, 4), **kw}
+        with pytest.raises(ValueError, match=match):
+            correlation_refine(**args)

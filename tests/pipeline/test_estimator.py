@@ -113,10 +113,10 @@ class TestInjectedMatches:
         seen = []
         real = est._estimate_crop
 
-        def spy(crop, Kc, A, pred1=None):
-            assert pred1 is not None                                     # the first pass is not run twice
+        def spy(crop, Kc, A, pred1=None, roll=None):
+            assert pred1 is not None and roll is None                    # the first pass is not run twice
             seen.append(crop.copy())
-            return real(crop, Kc, A, pred1)
+            return real(crop, Kc, A, pred1, roll)
 
         monkeypatch.setattr(est, "_estimate_crop", spy)
         img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
@@ -127,6 +127,47 @@ class TestInjectedMatches:
         plain = zoom_crop(img, K, None, 64, est.config.crop_pad)[0].astype(int)
         assert np.abs(seen[0].astype(int) - np.rot90(plain, k=-1)).mean() < 3
         assert np.abs(seen[1].astype(int) - np.rot90(plain, k=2)).mean() < 3
+
+    def test_rolled_copies_are_candidates(self, model, monkeypatch):
+        """A template with rotated copies: one query pass scores every (view, roll); the candidates are rolls,
+        ranked by their k best views' summed score, and each one's second pass gets the points of its own
+        roll's best views only."""
+        tpl = build_template(plane_views(4), model=model, weights_id="test:tiny", max_points=200, crop_size=64,
+                             rotations=(0.0, 120.0, 240.0))
+        assert tpl.num_views == 12
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        img = np.random.default_rng(4).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        # view j = source view j // 3 at roll j % 3; roll 2 has the best two views (j = 5, 11), roll 1 the next
+        fixed = torch.tensor([0.1, 0.3, 0.9, 0.05, 0.2, 0.8, 0.01, 0.4, 0.03, 0.02, 0.04, 0.7])
+        for n_cand, want_rolls in ((1, [2]), (2, [1, 2]), (0, [0, 1, 2])):
+            est = PoseEstimator(tpl, model=loose, crop_size=64, refine="none", retrieval_views=2,
+                                rotation_candidates=n_cand)
+            monkeypatch.setattr(est, "view_scores", lambda pred: fixed.clone())
+            calls, sels = [], []
+            real, real_ret = est._estimate_crop, est.retrieve_points
+
+            def spy(crop, Kc, A, pred1=None, roll=None, real=real):
+                calls.append(roll)
+                return real(crop, Kc, A, pred1, roll)
+
+            def ret(pred, k, roll=None, real_ret=real_ret):
+                sels.append(real_ret(pred, k) if roll is None else real_ret(pred, k, roll))
+                return sels[-1]
+
+            monkeypatch.setattr(est, "_estimate_crop", spy)
+            monkeypatch.setattr(est, "retrieve_points", ret)
+            est.estimate(img, K)
+            assert calls == want_rolls
+            for roll, sel in zip(calls, sels):
+                views = set(tpl.view_idx[sel].tolist())
+                top2 = sorted(range(roll, 12, 3), key=lambda j: -float(fixed[j]))[:2]
+                assert views == set(top2), (roll, views)
+        with pytest.raises(ValueError, match="roll"):
+            est.retrieve_points({}, 2, 3)
+        bad = Template(tpl.feat_c, tpl.feat_f, tpl.pts3d, tpl.kpts2d, tpl.view_idx, tpl.view_R, tpl.view_t,
+                       tpl.view_K, {**tpl.meta, "rotations": [0.0, 90.0, 180.0, 270.0, 45.0]})
+        with pytest.raises(ValueError, match="rotations"):
+            PoseEstimator(bad, model=loose)
 
     def test_pose_from_matches(self, model, template):
         X, R, t = _object_and_pose(1)
@@ -397,6 +438,44 @@ class TestRetrieval:
         a, b = est._first_pass(img), nocache._first_pass(img)
         assert torch.equal(a["kept_idx"], b["kept_idx"]) and torch.allclose(a["obj_score"], b["obj_score"], atol=1e-5)
 
+    def test_correlation_refinement_moves_the_keypoints(self, template, monkeypatch):
+        """corr_window = w: PnP gets the coarse keypoints moved by correlation_refine on the forward's fine map
+        and the matched points' fine features (the same keypoints as calling it directly), inside the window."""
+        from posematcher.model import correlation_refine
+
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        img = (np.random.default_rng(2).random((64, 64, 3)) * 255).astype(np.uint8)
+        base = PoseEstimator(template, model=loose, crop_size=64, refine="none")
+        est = PoseEstimator(template, model=loose, crop_size=64, refine="none", corr_window=5,
+                            corr_temperature=0.05)
+        seen = {}
+        real_fwd = loose.forward
+
+        def fwd(data):
+            seen["pred"] = real_fwd(data)
+            return seen["pred"]
+
+        monkeypatch.setattr(loose, "forward", fwd)
+        got = {}
+        real_pose = est._pose
+
+        def spy(kp, *a, **k):
+            got["kp"] = kp
+            return real_pose(kp, *a, **k)
+
+        monkeypatch.setattr(est, "_pose", spy)
+        est.estimate(img, K)
+        p = seen["pred"]
+        want, _ = correlation_refine(p["feat_f"], p["image_size"], p["match_kpts2d_c"],
+                                     p["obj_feat_f"][p["match_batch"], p["match_idx_o"]], 5, 1.0, 0.05)
+        c = p["match_kpts2d_c"].double().numpy()
+        assert len(c) > 0 and np.allclose(got["kp"], want.double().numpy(), atol=1e-6)
+        assert np.abs(got["kp"] - c).max() <= 2.0 + 1e-6 and np.abs(got["kp"] - c).max() > 0
+        # off (the default): PnP on the cell centres
+        monkeypatch.setattr(base, "_pose", spy)
+        base.estimate(img, K)
+        assert np.array_equal(got["kp"], seen["pred"]["match_kpts2d_c"].double().numpy())
+
     @pytest.mark.parametrize("kw", [{"retrieval_views": 0}, {"first_pass_points": 10 ** 6}, {"first_pass_points": 0}])
     def test_first_pass_points_off(self, template, kw):
         """Without retrieval, with 0 or with more points than the template: the first pass is the whole template."""
@@ -440,7 +519,10 @@ class TestInputs:
                                     {"precision": "fp16"}, {"retrieval_views": -1}, {"retrieval_views": True},
                                     {"retrieval_views": 1.5}, {"rotations": ()}, {"rotations": (0.0, float("nan"))},
                                     {"rotations": 90.0}, {"rotations": ("a",)}, {"first_pass_points": -1},
-                                    {"first_pass_points": 2.5}, {"first_pass_points": True}])
+                                    {"first_pass_points": 2.5}, {"first_pass_points": True}, {"corr_window": 4},
+                                    {"corr_window": 1}, {"corr_window": -3}, {"corr_window": 5.0},
+                                    {"corr_window": 5, "refine": "2d"}, {"corr_temperature": 0.0},
+                                    {"corr_temperature": "0.1"}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
@@ -497,6 +579,25 @@ class TestWeights:
         assert est.model.config.transformer.prune_keep == (0.3, 0.3)
         with pytest.raises(ValueError, match="trained that way"):
             PoseEstimator(tpl, weights=p, overrides={"backbone": {"grayscale": True}})
+
+    def test_weights_id_names_the_tensors_not_the_metadata(self, tmp_path, model):
+        """Recording other inference settings (a new file, other metadata, other bytes) keeps the id, so the
+        templates stay valid; any change of a tensor changes it; a file that is not safetensors is a ValueError."""
+        p = tmp_path / "w.safetensors"
+        model.save_weights(p)
+        q = W.record_inference_settings(p, tmp_path / "w2.safetensors", {"retrieval_views": 3}, match_threshold=0.3)
+        assert p.read_bytes() != q.read_bytes() and W.weights_id(q) == W.weights_id(p)
+        tpl = build_template(plane_views(2), weights=p, max_points=50, crop_size=64)
+        est = PoseEstimator(tpl, weights=q, crop_size=64)
+        assert est.config.retrieval_views == 3 and est.model.config.coarse.threshold == 0.3
+        other = tiny_pose_model()
+        with torch.no_grad():
+            next(other.parameters()).add_(1e-3)
+        other.save_weights(tmp_path / "w3.safetensors")
+        assert W.weights_id(tmp_path / "w3.safetensors") != W.weights_id(p)
+        (tmp_path / "bad.safetensors").write_bytes(b"\xff" * 16)
+        with pytest.raises(ValueError, match="not a readable safetensors"):
+            W.weights_id(tmp_path / "bad.safetensors")
 
     @pytest.mark.parametrize("weights,match", [("missing.safetensors", "no such file"), (3, "expected None")])
     def test_bad_weights(self, weights, match):

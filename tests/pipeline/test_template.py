@@ -97,9 +97,50 @@ class TestBuild:
         sel = set(farthest_point_sampling_2d(pts, 4, np.random.default_rng(0)).tolist())
         assert {2, 3, 4} <= sel and len(sel) == 4  # one of the two close points only
 
+    def test_rotated_copies(self, model, views, template):
+        """rotations = (0, a, ...): each view becomes one template view per angle with the same 3D points; a copy
+        is the view of the rolled camera (its keypoints re-project through view_R/t/K), its features are the
+        backbone's samples of the turned crop there, and the unturned copy is the plain template."""
+        import cv2
+
+        from posematcher.data.geometry import apply_affine, compose_affine, inplane_rotation
+        from posematcher.data.three_view import crop_view, dzi_box, mask_to_box
+
+        rots = (0.0, 90.0, 225.0)
+        tpl = build_template(views, model=model, weights_id="test:tiny", max_points=300, crop_size=64,
+                             rotations=rots)
+        assert tpl.num_views == 18 and tpl.meta["rotations"] == list(rots)
+        assert torch.allclose(_reproject(tpl), tpl.kpts2d.double(), atol=1e-3)
+        plain = tpl.view_idx % 3 == 0
+        assert torch.equal(tpl.pts3d[plain], template.pts3d) and torch.allclose(tpl.feat_c[plain], template.feat_c)
+        assert torch.equal(tpl.view_idx[plain] // 3, template.view_idx)
+        for r, deg in enumerate(rots):
+            j = 3 * 2 + r                                           # view 2 at rots[r]
+            sel = tpl.view_idx == j
+            # the same 3D points (a 90-degree turn keeps all of them; 225 may cut a few corners off)
+            base = tpl.pts3d[tpl.view_idx == 6]
+            assert sel.sum() <= len(base) and (sel.sum() == len(base) or deg == 225.0)
+            assert torch.allclose(tpl.view_R[j].double(),
+                                  torch.from_numpy(rot_z(deg) @ views[2].R), atol=1e-5)
+            v = views[2]
+            crop, Kc, A = crop_view(v.rgb, v.K, dzi_box(mask_to_box(v.mask), (64, 64), None, pad=1.2), (64, 64))
+            Ap, _, _ = inplane_rotation(Kc, deg, (31.5, 31.5))
+            Ar = compose_affine(Ap, A)
+            img = crop if deg == 0 else cv2.warpAffine(v.rgb, Ar, (64, 64), flags=cv2.INTER_LINEAR,
+                                                       borderMode=cv2.BORDER_CONSTANT)
+            x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255
+            with torch.no_grad():
+                f = model.extract_template_features(x, tpl.kpts2d[sel][None])
+            assert torch.allclose(f["feat_c"][0], tpl.feat_c[sel], atol=1e-5)
+        with pytest.raises(ValueError, match="rotated copies"):
+            tpl.subset_views(50)
+
     @pytest.mark.parametrize("kw,err", [({"max_points": 0}, ValueError), ({"sampling": "grid"}, ValueError),
                                         ({"crop_size": 60}, ValueError), ({"view_percent": 0}, ValueError),
-                                        ({"model": "net"}, TypeError)])
+                                        ({"model": "net"}, TypeError), ({"rotations": ()}, ValueError),
+                                        ({"rotations": (0.0, 360.0)}, ValueError),
+                                        ({"rotations": (0.0, float("nan"))}, ValueError),
+                                        ({"rotations": 90.0}, ValueError)])
     def test_bad_arguments(self, model, views, kw, err):
         args = {"model": model, "max_points": 10, "crop_size": 64, **kw}
         with pytest.raises(err):
