@@ -5,8 +5,9 @@
     python scripts/record_inference_settings.py WEIGHTS OUT --set crop_size=192 --set rotations=0,90,180,270 \
         --match-threshold 0.05
 
-Keys: those of posematcher.pose.weights.INFERENCE_DEFAULTS (crop_size, crop_pad, refine, retrieval_views,
-rotations, template_crop, template_crop_pad, template_points).
+Keys: those of posematcher.pose.weights.INFERENCE_DEFAULTS (crop_size, crop_pad, refine, retrieval_views, rotation_candidates,
+rotations, first_pass_points, corr_window, corr_temperature, template_crop, template_crop_pad, template_points,
+template_rotations).
 """
 from __future__ import annotations
 

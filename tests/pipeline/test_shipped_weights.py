@@ -10,9 +10,10 @@ import pytest
 from posematcher.pose import weights as W
 
 # ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC (2026-12-17): the shipped weights with their
-# recorded settings 1.0 (8 of 8; 0.75 with session 3's 8 hypotheses); the same weights with one rotation hypothesis
-# (settings lost) 0.375; random weights 0 (no match reaches the threshold).  The floor, 4 of 8, leaves two queries of room for BLAS/CPU
-# differences and still fails when the settings are dropped.
+# recorded settings 0.875 (7 of 8; session 4's 12 query rotations without template copies 1.0, session 3's 8
+# hypotheses 0.75); the same weights with one rotation and no template copies (settings lost) 0.375; random weights
+# 0 (no match reaches the threshold).  The floor, 4 of 8, leaves room for BLAS/CPU differences and still fails
+# when the settings are dropped.
 FLOOR = 0.5
 
 
@@ -31,7 +32,8 @@ def test_shipped_weights_are_the_default_and_carry_their_settings():
     s = W.inference_settings(model)
     assert model.inference, "the shipped weights record no inference settings"
     assert set(model.inference) <= set(W.INFERENCE_DEFAULTS)
-    assert len(s["rotations"]) > 1 and s["refine"] in ("none", "3d", "2d")
+    # rotation handling: query rotation hypotheses and/or rotated copies in the template
+    assert len(s["rotations"]) * len(s["template_rotations"]) > 1 and s["refine"] in ("none", "3d", "2d")
     assert wid.startswith("sha256:")
 
 
