@@ -169,7 +169,7 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
     rots = [float(a) for a in (template_rotations or inference_settings(model)["template_rotations"])]
     tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
     tpl = Template.load(tp) if tp is not None and tp.is_file() else None
-    if tpl is None or tpl.weights_id != wid or tpl.meta.get("rotations", [0.0]) != rots:
+    if tpl is None or tpl.weights_id != wid or list(tpl.rotations) != rots:
         tpl = build_template(ReferenceViews.from_bop(bop, obj_id, "train"), model=model, weights_id=wid,
                              rotations=rots)
         if tp is not None:

@@ -310,8 +310,10 @@ def _run_build_template(args) -> int:
                          overrides=network_overrides(grayscale=args.grayscale, layer=args.layer) or None,
                          progress=not args.no_progress)
     tpl.save(args.out)
-    print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views} of {len(views)} views of object "
-          f"{args.obj_id} in {tpl.meta['seconds']} s (weights {tpl.weights_id})")
+    n_rot = len(tpl.rotations)
+    print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views // n_rot} of {len(views)} views of object "
+          f"{args.obj_id}" + (f" x {n_rot} rotated copies" if n_rot > 1 else "")
+          + f" in {tpl.meta['seconds']} s (weights {tpl.weights_id})")
     return 0
 
 

@@ -20,7 +20,7 @@ import numpy as np
 __all__ = [
     "check_K", "check_pose", "check_points", "project", "backproject", "to_object", "fibonacci_sphere", "look_at",
     "rot_z", "rotation_angle_deg", "pairwise_rotation_angles_deg", "random_rotation", "axis_angle", "crop_K",
-    "crop_affine", "apply_affine", "compose_affine", "inplane_rotation",
+    "crop_affine", "apply_affine", "compose_affine", "inplane_rotation", "check_angles",
 ]
 
 
@@ -123,6 +123,21 @@ def look_at(direction: np.ndarray, distance: float, up: Sequence[float] = (0.0, 
     if inplane_deg:
         R = rot_z(inplane_deg) @ R
     return R, np.array([0.0, 0.0, float(distance)])
+
+
+def check_angles(value, name: str, distinct: bool = False) -> tuple[float, ...]:
+    """A non-empty sequence of finite angles in degrees (list, tuple or 1-D array of real numbers) as a tuple of
+    floats; ``distinct``: no two equal modulo 360.  ValueError naming ``name`` otherwise."""
+    ok = isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim == 1)
+    vals = tuple(value) if ok else ()
+    if not vals or not all(isinstance(a, (int, float, np.integer, np.floating)) and not isinstance(a, (bool, np.bool_))
+                           and np.isfinite(a) for a in vals):
+        raise ValueError(f"{name}: expected a non-empty sequence of finite angles in degrees, e.g. "
+                         f"(0.0, 90.0, 180.0, 270.0), got {value!r}")
+    out = tuple(float(a) for a in vals)
+    if distinct and len({a % 360.0 for a in out}) != len(out):
+        raise ValueError(f"{name}: expected angles distinct modulo 360 degrees, got {value!r}")
+    return out
 
 
 def rot_z(deg: float) -> np.ndarray:

@@ -95,6 +95,11 @@ class EvalConfig:
             raise ValueError(f"max_queries: expected >= 1, got {self.max_queries!r}")
         if self.layer not in (None, "io", "onepose"):
             raise ValueError(f"layer: expected 'io' or 'onepose', got {self.layer!r}")
+        if self.template_rotations is not None:
+            from ..data.geometry import check_angles
+
+            object.__setattr__(self, "template_rotations",
+                               check_angles(self.template_rotations, "template_rotations", distinct=True))
         for name in ("template_points", "template_crop"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
@@ -246,15 +251,18 @@ def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
 def _template_key(views, cfg: EvalConfig, wid: str | None, crop_pad: float) -> dict:
     """Everything a cached template depends on, as its metadata records it (:func:`posematcher.pose.build_template`):
     the source of the views (dataset root, reference split, annotations id), which views, the weights, the point
-    budget and sampling, the crop and the seed.  The network architecture is checked apart (its backbone)."""
+    budget and sampling, the crop, the seed and the rotated copies.  The network architecture is checked apart (its
+    backbone).  ``cfg``: resolved (:meth:`EvalConfig.resolved`)."""
     from ..pose import select_views_fps
+
+    if cfg.template_rotations is None:
+        raise ValueError("cfg: expected a resolved EvalConfig (template_rotations is None)")
 
     return {"source": views.source, "view_ids": [int(views.view_ids[i])
                                                  for i in select_views_fps(views.R, cfg.template_percent)],
             "weights_id": wid, "max_points": cfg.template_points, "view_percent": float(cfg.template_percent),
             "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed,
-            "rotations": [float(a) for a in (cfg.template_rotations if cfg.template_rotations is not None
-                                             else cfg.resolved().template_rotations)]}
+            "rotations": [float(a) for a in cfg.template_rotations]}
 
 
 # metadata fields added after the format's first files, with the value those files had

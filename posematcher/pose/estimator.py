@@ -13,7 +13,9 @@ With several in-plane ``rotations`` (hypotheses of the query's roll relative to 
 run once per hypothesis on the crop rotated about its centre -- the view of the camera rolled about its optical
 axis (:func:`~posematcher.data.geometry.inplane_rotation`), so the pose of each is exact -- and the hypothesis
 with the most PnP inliers wins (ties: more matches); its pose is rolled back to the query camera.  The
-template's object cache is shared by all hypotheses.
+template's object cache is shared by all hypotheses.  A template with rotated copies of its reference crops
+(``Template.rotations``) adds the template's roll to each hypothesis: with view retrieval a second-pass candidate
+is a (query rotation, roll) pair, and its second pass matches that roll's best views.
 
 The defaults of :class:`EstimatorConfig` come with the weights (:func:`~posematcher.pose.weights.inference_settings`:
 the settings the run was trained and validated with); keywords override them.
@@ -38,7 +40,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, check_K
+from ..data.geometry import apply_affine, check_angles, check_K
 from ..data.three_view import crop_view, dzi_box, roll_crop
 from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
@@ -115,15 +117,18 @@ class EstimatorConfig:
             summed pruning confidence (``obj_score``) of its points that survive the pruning, the second
             matches the query against the points of the ``k`` best views only (the template's point budget
             over ``k`` views: a density close to training's two templates, and fewer look-alike points from
-            far views competing in the dual softmax).  Costs a second, smaller forward pass.
+            far views competing in the dual softmax).  Costs a second, smaller forward pass.  With rotated copies
+            in the template: the ``k`` best views of one roll (see ``rotation_candidates``).
         rotations: in-plane rotation hypotheses of the query crop, degrees (``(0.0,)``: one pass, the paper).
             Each runs the network, PnP and refinement on the crop rotated about its centre; the one with the
             most PnP inliers gives the pose (see the module docstring).  Reference views rendered or captured
             at one roll meet queries at any roll: ``(0, 90, 180, 270)`` leaves at most 45 degrees to the
             network (trained with ``inplane_rot_deg``).  Costs one pass each.
-        rotation_candidates: with view retrieval and several rotations: ``n > 0`` runs the second pass, PnP and
-            refinement only for the ``n`` hypotheses whose first pass scores best (the summed score of their
-            ``retrieval_views`` best views); 0 (default) runs them for every hypothesis.
+        rotation_candidates: with view retrieval: ``n > 0`` runs the second pass, PnP and refinement only for the
+            ``n`` candidates whose first pass scores best (the summed score of their ``retrieval_views`` best
+            views); a candidate is a query rotation, or with rotated copies in the template (``Template.rotations``)
+            a (query rotation, template roll) pair scored by that roll's best views.  0 (default) runs them for
+            every candidate (rotations x rolls second passes).
         first_pass_points: with view retrieval: ``n > 0`` runs the first pass (which only ranks the reference
             views, and the rotation hypotheses) on ``n`` template points evenly strided over the template's
             order (every view keeps its share), with an object cache of its own; the second pass still matches
@@ -171,14 +176,7 @@ class EstimatorConfig:
                 or self.retrieval_views < 0:
             raise ValueError(f"retrieval_views: expected an int >= 0 (0 = the whole template), got "
                              f"{self.retrieval_views!r}")
-        rot = self.rotations
-        if isinstance(rot, (list, np.ndarray)):
-            rot = tuple(rot)
-        if not isinstance(rot, tuple) or not rot or not all(
-                isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in rot):
-            raise ValueError(f"rotations: expected a non-empty tuple of finite angles in degrees, e.g. "
-                             f"(0.0, 90.0, 180.0, 270.0), got {rot!r}")
-        object.__setattr__(self, "rotations", tuple(float(a) for a in rot))
+        object.__setattr__(self, "rotations", check_angles(self.rotations, "rotations"))
         if isinstance(self.rotation_candidates, bool) or not isinstance(self.rotation_candidates, int) \
                 or self.rotation_candidates < 0:
             raise ValueError(f"rotation_candidates: expected an int >= 0 (0 = every hypothesis), got "
@@ -194,8 +192,8 @@ class EstimatorConfig:
             raise ValueError("corr_window: the correlation refinement replaces the 2D fine matcher's keypoints; "
                              "use one of corr_window > 0 and refine='2d'")
         if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
-                and self.corr_temperature > 0):
-            raise ValueError(f"corr_temperature: expected a number > 0, got {self.corr_temperature!r}")
+                and 0 < self.corr_temperature < float("inf")):
+            raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -272,7 +270,8 @@ class PoseEstimator:
             its ``use_kernels`` is set to ``use_kernels``).
         config: an :class:`EstimatorConfig`; by default the settings recorded with the weights
             (:meth:`EstimatorConfig.for_model`).  Keywords change fields of either, e.g. ``crop_size=192``.
-        overrides: network config changes on top of the template's, e.g. ``{"transformer": {"prune_keep":
+        overrides: network config changes on top of the weights file's (random weights: the template's; the
+            inference fields, e.g. the match threshold, thus come from the file, not from the template), e.g. ``{"transformer": {"prune_keep":
             (0.3, 0.3)}}`` (pruning ablation) or ``{"fine": {"enabled": True}}`` (2D refinement).
     """
 
@@ -318,10 +317,6 @@ class PoseEstimator:
                              "overrides={'fine': {'enabled': True}}; trained weights must have it)")
         if config.refine == "3d" and model.refiner is None:
             raise ValueError("refine: '3d' needs the 3D refiner (network config refiner.enabled = True)")
-        n_roll = self._n_rolls
-        if n_roll < 1 or template.num_views % n_roll:
-            raise ValueError(f"template: its metadata names {n_roll} rotations, but its {template.num_views} views "
-                             f"are not a whole number of copies")
         self.model = model.eval()
         self._obj = template.to_batch()
         self._cache: dict | None = None
@@ -482,7 +477,7 @@ class PoseEstimator:
             top = torch.topk(s, k).indices
         else:
             n = self._n_rolls
-            if not 0 <= roll < n:
+            if isinstance(roll, bool) or not isinstance(roll, (int, np.integer)) or not 0 <= roll < n:
                 raise ValueError(f"roll: expected an index in [0, {n}) of the template's rotations, got {roll!r}")
             sr = s.view(-1, n)[:, roll]
             top = torch.topk(sr, min(k, sr.shape[0])).indices * n + roll
@@ -491,7 +486,7 @@ class PoseEstimator:
     @property
     def _n_rolls(self) -> int:
         """The template's rotated copies (1: none); template view ``j`` is at roll ``j % n``."""
-        return len(self.template.meta.get("rotations", [0.0]))
+        return len(self.template.rotations)
 
     def _autocast(self):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=resolve_precision(self.config.precision) == "bf16")

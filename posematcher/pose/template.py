@@ -39,7 +39,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, backproject, rot_z, to_object
+from ..data.geometry import apply_affine, backproject, check_angles, rot_z, to_object
 from ..data.three_view import crop_view, dzi_box, mask_to_box, roll_crop
 from .views import ReferenceViews, View, select_views_fps
 
@@ -88,7 +88,8 @@ class Template:
 
     ``M`` points, ``V`` views; ``meta`` holds ``obj_id``, ``name``, ``diameter`` (mm or None), ``symmetric``,
     ``weights_id``, ``model_config`` (dict), ``crop_size``, ``crop_pad``, ``sampling``, ``max_points``,
-    ``view_percent``, ``view_ids``, ``seed``, ``source`` (dict or None) and ``version``.
+    ``view_percent``, ``view_ids`` (the source views), ``seed``, ``source`` (dict or None), ``rotations`` (the rolls
+    of the rotated copies, :attr:`rotations`) and ``version``.
     """
     feat_c: torch.Tensor
     feat_f: torch.Tensor
@@ -118,6 +119,12 @@ class Template:
             raise ValueError("pts3d: the template has no point (empty masks or no valid depth in the views?)")
         if self.view_idx.dtype != torch.int64 or int(self.view_idx.min()) < 0 or int(self.view_idx.max()) >= V:
             raise ValueError(f"view_idx: expected int64 indices in [0, {V})")
+        if "rotations" in self.meta:
+            n = len(check_angles(self.meta["rotations"], "meta['rotations']", distinct=True))
+            src = self.meta.get("view_ids")
+            if V % n or (isinstance(src, list) and len(src) * n != V):
+                raise ValueError(f"meta['rotations']: {n} rotated copies do not fit the template's {V} views"
+                                 + (f" of {len(src)} source views" if isinstance(src, list) else ""))
 
     # ---- properties --------------------------------------------------------------------------------------
     @property
@@ -131,6 +138,12 @@ class Template:
     @property
     def obj_id(self) -> int:
         return int(self.meta.get("obj_id", 0))
+
+    @property
+    def rotations(self) -> tuple[float, ...]:
+        """The rolls of the template's rotated copies, degrees (``(0.0,)``: none, also for files without the
+        field); template view ``j`` is source view ``j // n`` at ``rotations[j % n]``."""
+        return tuple(float(a) for a in self.meta.get("rotations", [0.0]))
 
     @property
     def weights_id(self) -> str:
@@ -158,9 +171,9 @@ class Template:
         """The points of ``percent`` % of the views, chosen by farthest-point sampling over orientations (views
         renumbered; fewer points: to keep the point budget, build with ``view_percent`` instead).  Not for a
         template with rotated copies (build it with ``view_percent``)."""
-        if len(self.meta.get("rotations", [0.0])) > 1:
-            raise ValueError(f"percent: subset_views of a template with rotated copies "
-                             f"({self.meta['rotations']}) is not supported; build it with view_percent instead")
+        if len(self.rotations) > 1:
+            raise ValueError(f"template: subset_views of a template with rotated copies ({list(self.rotations)}) "
+                             f"is not supported; build it with view_percent instead")
         keep = select_views_fps(self.view_R.double().numpy(), percent)
         remap = torch.full((self.num_views,), -1, dtype=torch.int64)
         remap[torch.from_numpy(keep)] = torch.arange(len(keep))
@@ -251,7 +264,7 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         view_percent: use this percentage of the views, chosen by farthest-point sampling over orientations
             (the paper's template-count ablation); the budget is spread over the chosen views.
         crop_size: side of the square template crop (multiple of 8).  crop_pad: crop = mask box x this.
-        batch_size: crops per backbone call.  seed: the keypoint sampling's seed.  progress: a progress bar.
+        batch_size: crops per backbone call (at least one view's copies).  seed: the keypoint sampling's seed.  progress: a progress bar.
         rotations: in-plane rotations of each reference crop, degrees (module docstring; ``(0.0,)``: none, the
             paper; None: the weights' ``template_rotations``).  Keypoints a turned crop cuts off are left out
             of that copy.
@@ -280,12 +293,7 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         raise ValueError(f"crop_size: expected a positive multiple of 8, got {crop_size!r}")
     if not crop_pad > 0:
         raise ValueError(f"crop_pad: expected > 0, got {crop_pad!r}")
-    rots = tuple(rotations) if isinstance(rotations, (list, tuple, np.ndarray)) else None
-    if not rots or not all(isinstance(a, (int, float, np.floating)) and not isinstance(a, bool) and np.isfinite(a)
-                           for a in rots) or len(set(float(a) % 360.0 for a in rots)) != len(rots):
-        raise ValueError(f"rotations: expected a non-empty sequence of distinct finite angles in degrees, got "
-                         f"{rotations!r}")
-    rots = tuple(float(a) for a in rots)
+    rots = check_angles(rotations, "rotations", distinct=True)
     n_rot = len(rots)
     was_training = model.training
     model.eval()

@@ -107,7 +107,7 @@ def _tensors_sha256(path: Path) -> str:
         head = fh.read(8)
         n = int.from_bytes(head, "little") if len(head) == 8 else -1
         try:
-            if not 0 < n < 1 << 30:
+            if not 0 < n <= 100_000_000:                   # the safetensors format's header limit
                 raise ValueError("bad header length")
             header = json.loads(fh.read(n))
             if not isinstance(header, dict):

@@ -114,6 +114,9 @@ class TestPoseMatcher:
 
         views = ReferenceViews.from_bop(tiny_bop, 1, "train")
         cfg = EvalConfig(method="sift", template_points=128, template_crop=64, template_percent=50)
+        with pytest.raises(ValueError, match="resolved"):
+            _template_key(views, cfg, "sha256:abc", 1.2)
+        cfg = dataclasses.replace(cfg, template_rotations=(0.0,))
         k = _template_key(views, cfg, "sha256:abc", 1.2)
         assert set(k) == {"source", "view_ids", "weights_id", "max_points", "view_percent", "sampling", "crop_size",
                           "crop_pad", "seed", "rotations"}
@@ -121,6 +124,11 @@ class TestPoseMatcher:
         assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64 and k["rotations"] == [0.0]
         rot = _template_key(views, dataclasses.replace(cfg, template_rotations=(0.0, 90.0)), "sha256:abc", 1.2)
         assert rot["rotations"] == [0.0, 90.0]
+
+    @pytest.mark.parametrize("rot", [90.0, (), (0.0, 360.0), (0.0, float("inf")), ("a",)])
+    def test_bad_template_rotations(self, rot):
+        with pytest.raises(ValueError, match="template_rotations"):
+            EvalConfig(template_rotations=rot)
 
     def test_template_rotations_in_the_cache_key(self):
         """A template file from before rotated copies (no "rotations" field) is the plain template: it matches

@@ -137,7 +137,7 @@ class TestInjectedMatches:
         assert tpl.num_views == 12
         loose = tiny_pose_model(coarse={"threshold": 0.0})
         img = np.random.default_rng(4).integers(0, 255, (64, 64, 3), dtype=np.uint8)
-        # view j = source view j // 3 at roll j % 3; roll 2 has the best two views (j = 5, 11), roll 1 the next
+        # view j = source view j // 3 at roll j % 3; roll 2 has the best two views (j = 2, 5), roll 1 the next
         fixed = torch.tensor([0.1, 0.3, 0.9, 0.05, 0.2, 0.8, 0.01, 0.4, 0.03, 0.02, 0.04, 0.7])
         for n_cand, want_rolls in ((1, [2]), (2, [1, 2]), (0, [0, 1, 2])):
             est = PoseEstimator(tpl, model=loose, crop_size=64, refine="none", retrieval_views=2,
@@ -162,12 +162,9 @@ class TestInjectedMatches:
                 views = set(tpl.view_idx[sel].tolist())
                 top2 = sorted(range(roll, 12, 3), key=lambda j: -float(fixed[j]))[:2]
                 assert views == set(top2), (roll, views)
-        with pytest.raises(ValueError, match="roll"):
-            est.retrieve_points({}, 2, 3)
-        bad = Template(tpl.feat_c, tpl.feat_f, tpl.pts3d, tpl.kpts2d, tpl.view_idx, tpl.view_R, tpl.view_t,
-                       tpl.view_K, {**tpl.meta, "rotations": [0.0, 90.0, 180.0, 270.0, 45.0]})
-        with pytest.raises(ValueError, match="rotations"):
-            PoseEstimator(bad, model=loose)
+        for roll in (3, -1, True, 1.0):
+            with pytest.raises(ValueError, match="roll"):
+                est.retrieve_points({}, 2, roll)
 
     def test_pose_from_matches(self, model, template):
         X, R, t = _object_and_pose(1)

@@ -117,9 +117,15 @@ class TestBuild:
         for r, deg in enumerate(rots):
             j = 3 * 2 + r                                           # view 2 at rots[r]
             sel = tpl.view_idx == j
-            # the same 3D points (a 90-degree turn keeps all of them; 225 may cut a few corners off)
+            # the same 3D points: those whose turned keypoint lies inside the crop (a 90-degree turn of the
+            # square crop keeps every one)
             base = tpl.pts3d[tpl.view_idx == 6]
-            assert sel.sum() <= len(base) and (sel.sum() == len(base) or deg == 225.0)
+            plain_kp = tpl.kpts2d[tpl.view_idx == 6].double().numpy()
+            Ap0, _, _ = inplane_rotation(np.eye(3), deg, (31.5, 31.5))
+            turned = apply_affine(Ap0, plain_kp)
+            inside = ((turned >= -0.5) & (turned <= 63.5)).all(1)
+            assert torch.equal(tpl.pts3d[sel], base[torch.from_numpy(inside)])
+            assert torch.allclose(tpl.kpts2d[sel].double(), torch.from_numpy(turned[inside]), atol=1e-3)
             assert torch.allclose(tpl.view_R[j].double(),
                                   torch.from_numpy(rot_z(deg) @ views[2].R), atol=1e-5)
             v = views[2]
@@ -140,11 +146,24 @@ class TestBuild:
                                         ({"model": "net"}, TypeError), ({"rotations": ()}, ValueError),
                                         ({"rotations": (0.0, 360.0)}, ValueError),
                                         ({"rotations": (0.0, float("nan"))}, ValueError),
-                                        ({"rotations": 90.0}, ValueError)])
+                                        ({"rotations": 90.0}, ValueError), ({"rotations": (True,)}, ValueError)])
     def test_bad_arguments(self, model, views, kw, err):
         args = {"model": model, "max_points": 10, "crop_size": 64, **kw}
-        with pytest.raises(err):
+        with pytest.raises(err, match=next(iter(kw)) if "rotations" in kw else None):
             build_template(views, **args)
+
+    def test_rotations_take_integer_arrays(self, model, views, template):
+        tpl = build_template(views, model=model, weights_id="test:tiny", max_points=300, crop_size=64,
+                             rotations=np.arange(0, 360, 180))
+        assert tpl.rotations == (0.0, 180.0) and tpl.num_views == 12
+        assert template.rotations == (0.0,)
+        # metadata that does not fit the views is refused on construction (and so on load)
+        with pytest.raises(ValueError, match="rotations"):
+            Template(tpl.feat_c, tpl.feat_f, tpl.pts3d, tpl.kpts2d, tpl.view_idx, tpl.view_R, tpl.view_t, tpl.view_K,
+                     {**tpl.meta, "rotations": [0.0, 90.0, 180.0, 270.0]})
+        with pytest.raises(ValueError, match="rotations"):
+            Template(tpl.feat_c, tpl.feat_f, tpl.pts3d, tpl.kpts2d, tpl.view_idx, tpl.view_R, tpl.view_t, tpl.view_K,
+                     {**tpl.meta, "rotations": None})
 
     def test_no_valid_pixel(self, model):
         v = plane_views(2)
