@@ -95,11 +95,13 @@ class EvalConfig:
             raise ValueError(f"max_queries: expected >= 1, got {self.max_queries!r}")
         if self.layer not in (None, "io", "onepose"):
             raise ValueError(f"layer: expected 'io' or 'onepose', got {self.layer!r}")
-        if self.template_rotations is not None:
-            from ..data.geometry import check_angles
+        from ..data.geometry import check_angles
 
+        if self.template_rotations is not None:
             object.__setattr__(self, "template_rotations",
                                check_angles(self.template_rotations, "template_rotations", distinct=True))
+        if self.rotations is not None:
+            object.__setattr__(self, "rotations", check_angles(self.rotations, "rotations"))
         for name in ("template_points", "template_crop"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
@@ -115,10 +117,7 @@ class EvalConfig:
         rec = inference_settings(model)
         ch = {k: rec[k] for k in ("template_points", "template_crop", "template_rotations", *WEIGHTS_SETTINGS)
               if getattr(self, k) is None}
-        for k in ("rotations", "template_rotations"):
-            if k in ch:
-                ch[k] = tuple(float(a) for a in ch[k])
-        return dataclasses.replace(self, **ch)
+        return dataclasses.replace(self, **ch)      # __post_init__ makes the angles tuples of floats
 
 
 def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:

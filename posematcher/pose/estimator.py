@@ -207,9 +207,7 @@ class EstimatorConfig:
         if bad:
             raise TypeError(f"EstimatorConfig: unknown settings {sorted(bad)} (expected some of {sorted(names)})")
         base = {k: v for k, v in rec.items() if k in names}
-        if "rotations" in base:
-            base["rotations"] = tuple(float(a) for a in base["rotations"])
-        return cls(**{**base, **changes})
+        return cls(**{**base, **changes})       # __post_init__ makes rotations a tuple of floats
 
 
 def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -365,12 +363,8 @@ class PoseEstimator:
             for j, h in enumerate(hyps):
                 first[j] = self._first_pass(h[1])
                 s = self.view_scores(first[j])
-                if n_roll == 1:
-                    cands.append((float(torch.topk(s, k).values.sum()), j, None))
-                    continue
-                sr = s.view(-1, n_roll)
-                for r in range(n_roll):
-                    cands.append((float(torch.topk(sr[:, r], min(k, sr.shape[0])).values.sum()), j, r))
+                for r in ((None,) if n_roll == 1 else range(n_roll)):
+                    cands.append((float(self._top_views(s, k, r)[0].sum()), j, r))
             keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
             jobs = [(cands[i][1], cands[i][2]) for i in keep]
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
@@ -435,8 +429,7 @@ class PoseEstimator:
         sel = None
         if 0 < cfg.retrieval_views < self.template.num_views:
             tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
-            sel = self.retrieve_points(pred, cfg.retrieval_views) if roll is None else \
-                self.retrieve_points(pred, cfg.retrieval_views, roll)
+            sel = self.retrieve_points(pred, cfg.retrieval_views, roll)
             feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
             data = {"image": _crop_tensor(crop), **{k: v[:, sel] for k, v in self._obj.items()}}
             if feats is not None:
@@ -472,16 +465,22 @@ class PoseEstimator:
     def retrieve_points(self, pred: dict, k: int, roll: int | None = None) -> torch.Tensor:
         """int64 indices (ascending) of the template points of the ``k`` views with the best
         :meth:`view_scores` (``roll``: among the views of that rotated copy of the template only)."""
-        s = self.view_scores(pred)
-        if roll is None:
-            top = torch.topk(s, k).indices
-        else:
-            n = self._n_rolls
-            if isinstance(roll, bool) or not isinstance(roll, (int, np.integer)) or not 0 <= roll < n:
-                raise ValueError(f"roll: expected an index in [0, {n}) of the template's rotations, got {roll!r}")
-            sr = s.view(-1, n)[:, roll]
-            top = torch.topk(sr, min(k, sr.shape[0])).indices * n + roll
+        top = self._top_views(self.view_scores(pred), k, roll)[1]
         return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
+
+    def _top_views(self, scores: torch.Tensor, k: int, roll: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scores, template view indices)`` of the ``k`` best of :meth:`view_scores` ``scores``: among every
+        view (``roll`` None) or among the views of one roll of the template's rotated copies (view ``j`` is at
+        roll ``j % n``; at most the number of source views)."""
+        if roll is None:
+            v = torch.topk(scores, k)
+            return v.values, v.indices
+        n = self._n_rolls
+        if isinstance(roll, bool) or not isinstance(roll, (int, np.integer)) or not 0 <= roll < n:
+            raise ValueError(f"roll: expected an index in [0, {n}) of the template's rotations, got {roll!r}")
+        sr = scores.view(-1, n)[:, roll]
+        v = torch.topk(sr, min(k, sr.shape[0]))
+        return v.values, v.indices * n + roll
 
     @property
     def _n_rolls(self) -> int:

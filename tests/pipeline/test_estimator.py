@@ -109,7 +109,7 @@ class TestInjectedMatches:
                             rotations=(0.0, 90.0, 180.0, 270.0), rotation_candidates=2)
         scores = iter([1.0, 5.0, 3.0, 2.0])                               # hypotheses 90 and 180 are the best
         monkeypatch.setattr(est, "view_scores", lambda pred: torch.tensor([next(scores), 0.0, 0.0, 0.0]))
-        monkeypatch.setattr(est, "retrieve_points", lambda pred, k: torch.arange(template.num_points))
+        monkeypatch.setattr(est, "retrieve_points", lambda pred, k, roll=None: torch.arange(template.num_points))
         seen = []
         real = est._estimate_crop
 
@@ -151,7 +151,7 @@ class TestInjectedMatches:
                 return real(crop, Kc, A, pred1, roll)
 
             def ret(pred, k, roll=None, real_ret=real_ret):
-                sels.append(real_ret(pred, k) if roll is None else real_ret(pred, k, roll))
+                sels.append(real_ret(pred, k, roll))
                 return sels[-1]
 
             monkeypatch.setattr(est, "_estimate_crop", spy)
@@ -361,8 +361,8 @@ class TestRetrieval:
         picked = {}
         orig = est.retrieve_points
 
-        def spy(pred, k):
-            picked["sel"] = orig(pred, k)
+        def spy(pred, k, roll=None):
+            picked["sel"] = orig(pred, k, roll)
             picked["M"] = pred["obj_pts3d"].shape[1]
             return picked["sel"]
 
@@ -401,8 +401,8 @@ class TestRetrieval:
         monkeypatch.setattr(loose, "forward", fwd)
         orig = est.retrieve_points
 
-        def spy(pred, k):
-            picked["pred"], picked["sel"] = pred, orig(pred, k)
+        def spy(pred, k, roll=None):
+            picked["pred"], picked["sel"] = pred, orig(pred, k, roll)
             return picked["sel"]
 
         monkeypatch.setattr(est, "retrieve_points", spy)
