@@ -322,8 +322,10 @@ class Renderer:
 
 
 class BackgroundSampler:
-    """Random backgrounds: material images (robosuite / LIBERO when installed), fractal noise, procedural
-    patterns, solid colours and, once some are added with :meth:`add`, crops of other renders.
+    """Random backgrounds: material images (by default the training materials of
+    :func:`~posematcher.data.textures.material_image_paths`: robosuite's, never the LIBERO evaluation textures),
+    fractal noise, procedural patterns, solid colours and, once some are added with :meth:`add`, crops of other
+    renders.
 
     ``materials`` (RGB uint8 images or image paths) defaults to the installed material images; pass ``()`` for
     procedural only (then the result depends on nothing installed)."""
