@@ -46,7 +46,7 @@ from .geometry import (apply_affine, axis_angle, backproject, compose_affine, cr
 
 __all__ = [
     "ThreeViewConfig", "ThreeViewDataset", "fibonacci_views", "distance_for_span", "sample_positive",
-    "sample_negative", "viewpoint_direction", "sample_template_points", "coarse_cell_centres", "query_ground_truth", "refinement_targets",
+    "sample_negative", "sample_extra", "viewpoint_direction", "sample_template_points", "coarse_cell_centres", "query_ground_truth", "refinement_targets",
     "dzi_box", "crop_view", "roll_crop", "photometric", "apply_canonical_change", "mask_to_box",
 ]
 
@@ -105,6 +105,21 @@ def sample_negative(angles_deg: np.ndarray, rng: np.random.Generator, k: int = 5
         raise ValueError("angles_deg: no candidate view for T- (need at least two views of the object)")
     far = np.argsort(-a, kind="stable")[:min(k, n_valid)]
     return int(far[rng.integers(0, len(far))])
+
+
+def sample_extra(angles_deg: np.ndarray, rng: np.random.Generator, n: int, max_deg: float = 45.0,
+                 exclude: Sequence[int] = ()) -> list[int]:
+    """``n`` distinct indices drawn uniformly among the views within ``max_deg`` of the query (rotation angle),
+    never one of ``exclude``; when fewer lie within, the nearest remaining views fill up (fewer than ``n`` only when
+    the object has fewer views)."""
+    a = np.asarray(angles_deg, np.float64).copy()
+    a[list(exclude)] = np.nan
+    cand = np.flatnonzero(a <= max_deg)
+    take = [int(i) for i in rng.permutation(cand)[:n]]
+    if len(take) < n:
+        rest = [int(i) for i in np.argsort(a, kind="stable") if np.isfinite(a[i]) and int(i) not in take]
+        take += rest[: n - len(take)]
+    return take
 
 
 def viewpoint_direction(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -285,7 +300,12 @@ def apply_canonical_change(Rc: np.ndarray, Rs: Sequence[np.ndarray]) -> list[np.
 @dataclass(frozen=True)
 class ThreeViewConfig:
     """Three-view sampling and augmentation settings; the defaults are the paper's where it gives them
-    (T+ in [5, 25] degrees, T- among the 5 farthest, M = 2048 points per template, stride 8)."""
+    (T+ in [5, 25] degrees, T- among the 5 farthest, M = 2048 points per template, stride 8).
+
+    ``extra_templates > 0`` (not in the paper) adds that many more views of the object after T+ and T-, drawn
+    among the views within ``extra_max_deg`` of the query (:func:`sample_extra`): an object cloud like the
+    estimator's second pass, which matches against the points of the few best reference views (near-duplicate
+    points of neighbouring views included). The sample then has ``2 + extra_templates`` templates."""
     query_size: tuple[int, int] = (256, 256)         # (H, W) of the query crop, multiples of stride
     template_size: tuple[int, int] = (256, 256)      # (H, W) of the template crops
     points_per_template: int = 2048
@@ -313,6 +333,8 @@ class ThreeViewConfig:
     init_offset_px: float = 16.0
     init_zoom: tuple[float, float] = (0.85, 1.15)
     inplane_rot_deg: float = 0.0                     # query crop rolled by U(-this, this) degrees (augment)
+    extra_templates: int = 0                         # more views beside T+ and T- (an inference-like cloud)
+    extra_max_deg: float = 45.0                      # ... drawn among the views this near the query
 
     def __post_init__(self):
         for name in ("query_size", "template_size"):
@@ -326,6 +348,11 @@ class ThreeViewConfig:
             raise ValueError(f"pos_range_deg: expected 0 <= lo < hi, got {self.pos_range_deg}")
         if not 0 <= self.inplane_rot_deg <= 180:
             raise ValueError(f"inplane_rot_deg: expected degrees in [0, 180], got {self.inplane_rot_deg!r}")
+        if isinstance(self.extra_templates, bool) or not isinstance(self.extra_templates, int) \
+                or self.extra_templates < 0:
+            raise ValueError(f"extra_templates: expected an int >= 0, got {self.extra_templates!r}")
+        if not 0 < self.extra_max_deg <= 180:
+            raise ValueError(f"extra_max_deg: expected degrees in (0, 180], got {self.extra_max_deg!r}")
 
     @classmethod
     def paper(cls) -> "ThreeViewConfig":
@@ -415,8 +442,13 @@ class ThreeViewDataset(Dataset):
             raise IndexError(f"index {index} out of range [0, {len(self)})")
         cfg = self.cfg
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])
-        qi, pi, ni, _ = self.sample_indices(index, rng)
-        views = [self.instances[k] for k in (qi, pi, ni)]
+        qi, pi, ni, ang = self.sample_indices(index, rng)
+        picked = [qi, pi, ni]
+        if cfg.extra_templates:
+            g = self.groups[self.instances[qi].obj_id]
+            pos = [int(np.flatnonzero(g == k)[0]) for k in picked]
+            picked += [int(g[e]) for e in sample_extra(ang, rng, cfg.extra_templates, cfg.extra_max_deg, pos)]
+        views = [self.instances[k] for k in picked]
         Rc = random_rotation(rng)    # always drawn, so that switching the change off leaves the rest identical
         if not (cfg.augment and cfg.canonical_change):
             Rc = np.eye(3)

@@ -41,7 +41,8 @@ def three_view_config(cfg: TrainConfig, augment: bool = True):
     base = ThreeViewConfig.paper() if cfg.model == "paper" else ThreeViewConfig.cpu_small()
     return dataclasses.replace(base, query_size=(cfg.crop, cfg.crop), template_size=(cfg.crop, cfg.crop),
                                points_per_template=cfg.points_per_template, augment=augment,
-                               inplane_rot_deg=cfg.inplane_rot_deg)
+                               inplane_rot_deg=cfg.inplane_rot_deg, extra_templates=cfg.extra_templates,
+                               extra_max_deg=cfg.extra_max_deg)
 
 
 class ModelPoints:

@@ -87,6 +87,9 @@ class TrainConfig:
             (:class:`posematcher.train.losses.LossConfig`; paper: none, 0).
         inplane_rot_deg: the query camera is rolled about its optical axis by U(-this, this) degrees
             (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's sampling, no roll).
+        extra_templates: more templates per sample beside T+ and T-, views within ``extra_max_deg`` of the query
+            (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's two templates).
+        extra_max_deg: the angle (degrees) within which those views are drawn.
         channels_last: model and images in channels-last memory format (CPU convolutions).
         num_workers: DataLoader worker processes (0 = load in the training process).
         threads: torch intra-op threads per process (0 = torch's default).
@@ -129,6 +132,8 @@ class TrainConfig:
     init_weights: str = ""
     inplane_rot_deg: float = 0.0
     prune_weight: float = 0.0
+    extra_templates: int = 0
+    extra_max_deg: float = 45.0
     channels_last: bool = False
     num_workers: int = 0
     threads: int = 0
@@ -157,7 +162,8 @@ class TrainConfig:
         for name in ("epochs", "queries_per_object", "points_per_template", "batch_size", "lr_ref_batch",
                      "log_every", "val_batch_size", "keep_last", "pnp_iterations"):
             _int(name, getattr(self, name), 1)
-        for name in ("max_steps", "seed", "num_workers", "threads", "ckpt_every", "val_every", "val_max_samples"):
+        for name in ("max_steps", "seed", "num_workers", "threads", "ckpt_every", "val_every", "val_max_samples",
+                     "extra_templates"):
             _int(name, getattr(self, name), 0)
         _int("crop", self.crop, 8)
         if self.crop % 8:
@@ -173,6 +179,7 @@ class TrainConfig:
         _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
         _float("inplane_rot_deg", self.inplane_rot_deg, 0.0, 180.0)
         _float("prune_weight", self.prune_weight, 0.0)
+        _float("extra_max_deg", self.extra_max_deg, 0.0, 180.0, lo_open=True)
         if (not isinstance(self.betas, tuple) or len(self.betas) != 2
                 or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in self.betas)):
             raise ValueError(f"betas: expected a tuple of two floats in [0, 1), got {self.betas!r}")

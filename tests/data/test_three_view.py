@@ -10,7 +10,8 @@ from posematcher.data.geometry import (apply_affine, crop_K, look_at, pairwise_r
 from posematcher.data.render import Renderer
 from posematcher.data.three_view import (ThreeViewConfig, ThreeViewDataset, coarse_cell_centres, crop_view,
                                          dzi_box, fibonacci_views, photometric, refinement_targets,
-                                         sample_negative, sample_positive, sample_template_points)
+                                         sample_extra, sample_negative, sample_positive,
+                                         sample_template_points)
 
 CFG = ThreeViewConfig(query_size=(96, 96), template_size=(64, 64), points_per_template=384, min_px=64)
 
@@ -44,6 +45,22 @@ class TestViews:
         assert far == {3, 5, 6, 7, 8}                                   # uniform among the 5 farthest
         with pytest.raises(ValueError, match="T\\+"):
             sample_positive(np.zeros(1), rng, exclude=0)
+
+
+    def test_extra_views_near_the_query(self):
+        a = np.array([0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 170.0, 12.0])
+        rng = np.random.default_rng(0)
+        seen = set()
+        for _ in range(200):
+            e = sample_extra(a, rng, 3, 45.0, exclude=(0, 1, 7))
+            assert len(e) == len(set(e)) == 3
+            assert not {0, 1, 7} & set(e) and all(a[i] <= 45.0 for i in e)
+            seen |= set(e)
+        assert seen == {2, 3, 4, 8}                                      # uniform among those within 45 degrees
+        # too few within: the nearest others fill up; never more than the views there are
+        assert set(sample_extra(a, rng, 2, 11.0, exclude=(0,))) == {1, 8}
+        assert set(sample_extra(a, rng, 2, 5.0, exclude=(0,))) == {1, 8}
+        assert sorted(sample_extra(a, rng, 20, 45.0, exclude=(0,))) == list(range(1, 9))
 
 
 class TestBackProjection:
@@ -269,6 +286,37 @@ class TestDataset:
             va[pos] = -1
             assert ds._pos_in_group[n][1] in np.argsort(-va)[:5]
         assert in_range >= 24
+
+    def test_extra_templates_are_near_views_with_ground_truth(self, small_cache):
+        cfg = CFG.__class__(**{**CFG.__dict__, "extra_templates": 3, "canonical_change": False})
+        ds = ThreeViewDataset(small_cache, cfg)
+        Mt, T = cfg.points_per_template, 5
+        extra_gt = 0
+        for i in range(0, 200, 25):
+            s = ds[i]
+            assert s["template_images"].shape == (T, 3, 64, 64) and s["template_pts3d"].shape == (T, Mt, 3)
+            assert s["gt_kpts"].shape == (T * Mt, 2) and (s["gt_match"] < T * Mt).all()
+            Rq = s["R"].double().numpy()
+            Rt = s["template_R"].double().numpy()
+            assert len({tuple(np.round(R, 6).ravel()) for R in Rt}) == T   # five different views
+            # the extras: within 45 degrees of the query, or (too few there) the nearest of the other views
+            group = pairwise_rotation_angles_deg(Rq[None], ds._R[int(s["obj_id"])])[0]
+            picked = [rotation_angle_deg(Rq, R) for R in Rt]
+            rest = np.sort(group)[1:]                                     # without the query itself (angle 0)
+            for a in picked[:2]:
+                rest = np.delete(rest, np.argmin(np.abs(rest - a)))
+            within = int((rest <= 45.0).sum())
+            extra = np.sort(picked[2:])
+            if within >= 3:
+                assert extra.max() <= 45.0 + 1e-3, picked
+            else:
+                assert np.allclose(extra, np.sort(rest)[:3], atol=1e-3), (picked, np.sort(rest)[:4])
+            extra_gt += int((s["gt_match"] >= 2 * Mt).sum())
+        assert extra_gt > 0                    # near views share the query's surface: some cells match their points
+        with pytest.raises(ValueError, match="extra_templates"):
+            CFG.__class__(extra_templates=-1)
+        with pytest.raises(ValueError, match="extra_max_deg"):
+            CFG.__class__(extra_max_deg=0.0)
 
     def test_deterministic_and_epochs(self, small_cache):
         ds = ThreeViewDataset(small_cache, CFG, seed=7)
