@@ -333,6 +333,9 @@ def _estimator_flags(p) -> None:
     p.add_argument("--first-pass-points", type=int, default=None, metavar="N",
                    help="with view retrieval: the first pass (which ranks the views and hypotheses) on N template "
                         "points strided over the template (0 = all; default: the weights' setting)")
+    p.add_argument("--first-pass-layers", type=int, default=None, metavar="K",
+                   help="with view retrieval: the first pass stops after K IO-Layers and ranks the views by that "
+                        "layer's pruning score (0 = the whole network; default: the weights' setting)")
     p.add_argument("--corr-window", type=int, default=None, metavar="W",
                    help="0: PnP on the coarse cell centres; odd W >= 3: each coarse keypoint moved to the "
                         "correlation peak of its template point's fine feature over W x W query pixels "
@@ -479,6 +482,7 @@ def _run_evaluate(args) -> int:
                      precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
                      template_rotations=args.template_rotations,
                      rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
+                     first_pass_layers=args.first_pass_layers,
                      corr_window=args.corr_window, corr_temperature=args.corr_temperature, refine=args.refine,
                      grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz, viz_max=args.viz_max,

@@ -67,6 +67,7 @@ class EvalConfig:
     rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
     rotation_candidates: int | None = None       # hypotheses past the first pass (EstimatorConfig; 0 = all)
     first_pass_points: int | None = None         # template points of the first pass (EstimatorConfig; 0 = all)
+    first_pass_layers: int | None = None         # IO-Layers of the first pass (EstimatorConfig; 0 = all)
     corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
     corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
     grayscale: bool = False

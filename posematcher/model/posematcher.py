@@ -58,7 +58,10 @@ class PoseMatcher(nn.Module):
     batch carries an initial pose (training); at inference the estimator runs PnP on the matches and calls
     :meth:`refine`.
 
-    ``forward(data, dense=None)`` never mutates ``data``.  In eval mode the query-independent object side (3D
+    ``forward(data, dense=None, layers=None)`` never mutates ``data``.  ``layers = k`` (eval mode, ``1 <= k <
+    L``) stops after the first ``k`` IO-Layers and returns only ``image_size``, ``hw_c``, ``backbone_feats``,
+    ``prune_idx`` (the prunings before layer ``k``), ``kept_idx`` / ``kept_mask [B, M_k]`` (the points layer ``k``
+    ran on) and ``obj_score [B, M_k]``: layer ``k``'s pruning score (0 on masked points), e.g. to rank views.  In eval mode the query-independent object side (3D
     encoding, the first IO-Layer's object projections, self-attention and static update terms,
     :meth:`encode_object`) is taken from ``data["obj_cache"]`` or computed in the call the same way, and the first
     layer runs as :meth:`IOLayer.forward_prepared` (the training-mode fused layer to float rounding).  ``dense`` (default: ``self.training``) materialises
@@ -448,7 +451,14 @@ class PoseMatcher(nn.Module):
         return cache
 
     # ---- forward -------------------------------------------------------------------------------------------
-    def forward(self, data: Mapping[str, Any], dense: bool | None = None) -> dict:
+    def forward(self, data: Mapping[str, Any], dense: bool | None = None, layers: int | None = None) -> dict:
+        if layers is not None:
+            L = len(self.layers)
+            if isinstance(layers, bool) or not isinstance(layers, int) or not 1 <= layers < L:
+                raise ValueError(f"layers: expected None or an int in [1, {L - 1}] (stop after that many of the "
+                                 f"{L} IO-Layers), got {layers!r}")
+            if self.training:
+                raise ValueError("layers: stopping early is for inference (model.eval()), not training")
         inp = self._parse(data)
         dense = self.training if dense is None else bool(dense)
         image = inp["image"]
@@ -525,6 +535,11 @@ class PoseMatcher(nn.Module):
                 score = P_l.detach().sum(dim=1).float()
             else:
                 score = self.coarse_matcher.obj_score(x_i, x_o, None, mo, dense=dense).float()
+            if layers is not None and li == layers - 1:
+                # early stop: this layer's pruning score over the points it ranks, no pruning and no matching
+                return {"image_size": size, "hw_c": (hc, wc), "backbone_feats": (feat_c, feat_f),
+                        "obj_score": score.masked_fill(~m_cur, 0.0), "kept_idx": idx, "kept_mask": m_cur,
+                        "prune_idx": prune_idx}
             score = score.masked_fill(~m_cur, float("-inf"))
             if use_gt_prune:
                 score = torch.where(gt_hit.gather(1, idx) & m_cur, score + _GT_BONUS, score)

@@ -53,7 +53,7 @@ REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
 WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
-                    "corr_window", "corr_temperature")
+                    "first_pass_layers", "corr_window", "corr_temperature")
 from ..ops.cpu import PRECISIONS, resolve_precision
 
 
@@ -133,6 +133,9 @@ class EstimatorConfig:
             views, and the rotation hypotheses) on ``n`` template points evenly strided over the template's
             order (every view keeps its share), with an object cache of its own; the second pass still matches
             the retrieved views' full points.  0 (default) or ``n >=`` the template's points: the whole template.
+        first_pass_layers: with view retrieval: ``k > 0`` stops the first pass after ``k`` IO-Layers (fewer than
+            the network has) and ranks the views by that layer's pruning score over every point it ran on
+            (``PoseMatcher.forward(layers=k)``); 0 (default): the whole network, the final ``obj_score``.
         corr_window: 0 (default, the paper): PnP on the coarse cell centres (or the 2D fine matcher's keypoints).
             An odd ``w >= 3``: each coarse keypoint moves to the soft-argmax of the cosine similarity between its
             template point's fine feature and the query's fine map over ``w x w`` pixels around the cell centre
@@ -153,6 +156,7 @@ class EstimatorConfig:
     rotations: tuple[float, ...] = (0.0,)
     rotation_candidates: int = 0
     first_pass_points: int = 0
+    first_pass_layers: int = 0
     corr_window: int = 0
     corr_temperature: float = 0.1
 
@@ -185,6 +189,10 @@ class EstimatorConfig:
                 or self.first_pass_points < 0:
             raise ValueError(f"first_pass_points: expected an int >= 0 (0 = the whole template), got "
                              f"{self.first_pass_points!r}")
+        if isinstance(self.first_pass_layers, bool) or not isinstance(self.first_pass_layers, int) \
+                or self.first_pass_layers < 0:
+            raise ValueError(f"first_pass_layers: expected an int >= 0 (0 = the whole network), got "
+                             f"{self.first_pass_layers!r}")
         w = self.corr_window
         if isinstance(w, bool) or not isinstance(w, int) or w < 0 or (w > 0 and (w < 3 or w % 2 == 0)):
             raise ValueError(f"corr_window: expected 0 (off) or an odd int >= 3, got {w!r}")
@@ -390,11 +398,15 @@ class PoseEstimator:
         points it ran on (absent for the whole template)."""
         x = _crop_tensor(crop)
         sub = self._first_pass_subset()
+        cfg = self.config
+        kw = {}
+        if cfg.first_pass_layers and 0 < cfg.retrieval_views < self.template.num_views:
+            kw["layers"] = cfg.first_pass_layers       # the first pass only ranks the views: stop early
         with torch.inference_mode(), self._autocast():
             if sub is None:
-                return self.model({"image": x, **self._obj, **self._object_cache()})
+                return self.model({"image": x, **self._obj, **self._object_cache()}, **kw)
             idx, obj, cache = sub
-            pred = self.model({"image": x, **obj, **cache})
+            pred = self.model({"image": x, **obj, **cache}, **kw)
         pred["point_idx"] = idx
         return pred
 

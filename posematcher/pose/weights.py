@@ -57,6 +57,7 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
     "rotation_candidates": 0,    # EstimatorConfig.rotation_candidates
     "first_pass_points": 0,      # EstimatorConfig.first_pass_points (0 = the whole template)
+    "first_pass_layers": 0,      # EstimatorConfig.first_pass_layers (0 = the whole network)
     "corr_window": 0,            # EstimatorConfig.corr_window (0 = PnP on the coarse cell centres)
     "corr_temperature": 0.1,     # EstimatorConfig.corr_temperature
     "template_crop": 256,        # reference crop side (build_template's crop_size)

@@ -138,6 +138,30 @@ class TestPruning:
             assert torch.equal(a, b)
         assert any(not gt[b] <= set(off["kept_idx"][b].tolist()) for b in range(2))
 
+    def test_early_stop_returns_the_pruning_score(self):
+        """forward(layers=k): layer k's pruning score over the points it ran on, the one the full forward prunes by
+        (its top-k are the points the k-th pruning keeps)."""
+        model = tiny().eval()
+        batch = model_batch(B=2)
+        with torch.no_grad():
+            full = model(batch)
+            s1, s2 = model(batch, layers=1), model(batch, layers=2)
+        assert "match_idx_o" not in s1 and s1["obj_score"].shape == (2, 64)
+        assert torch.equal(s1["kept_idx"], torch.arange(64).expand(2, 64))
+        assert torch.equal(s2["kept_idx"], full["prune_idx"][0]) and len(s2["prune_idx"]) == 1
+        for s, kept in ((s1, full["prune_idx"][0]), (s2, full["prune_idx"][1])):
+            top = torch.topk(s["obj_score"], kept.shape[1], dim=1).indices.sort(dim=1).values
+            assert torch.equal(s["kept_idx"].gather(1, top), kept)
+        assert torch.equal(s1["backbone_feats"][0], full["backbone_feats"][0])
+
+    @pytest.mark.parametrize("bad", [0, 3, True, 1.0])
+    def test_early_stop_bad_layers(self, bad):
+        model = tiny().eval()
+        with pytest.raises(ValueError, match="layers: expected None or an int in \\[1, 2\\]"):
+            model(model_batch(B=1), layers=bad)
+        with pytest.raises(ValueError, match="layers: stopping early is for inference"):
+            tiny().train()(model_batch(B=1), layers=1)
+
     def test_score_is_confidence_column_sum(self):
         """At the last layer obj_score is the column sum of the dense P."""
         model = tiny()

@@ -473,6 +473,34 @@ class TestRetrieval:
         base.estimate(img, K)
         assert np.array_equal(got["kp"], seen["pred"]["match_kpts2d_c"].double().numpy())
 
+    def test_first_pass_stops_early(self, template, monkeypatch):
+        """first_pass_layers = k: pass 1 stops after k IO-Layers (the views ranked by that layer's pruning score over
+        the whole template), pass 2 runs the whole network; without retrieval it does nothing."""
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        est = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=2, refine="none",
+                            first_pass_layers=1)
+        calls = []
+        real_fwd = loose.forward
+
+        def fwd(data, **kw):
+            calls.append((data["obj_pts3d"].shape[1], kw.get("layers")))
+            return real_fwd(data, **kw)
+
+        monkeypatch.setattr(loose, "forward", fwd)
+        img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
+        est.estimate(img, K)
+        M = template.num_points
+        assert calls[0] == (M, 1) and calls[1][1] is None and calls[1][0] < M
+        pred = est._first_pass(img)
+        assert pred["obj_score"].shape == (1, M) and "match_idx_o" not in pred
+        v = est.view_scores(pred)
+        assert torch.allclose(v, torch.zeros(template.num_views).index_add_(0, template.view_idx, pred["obj_score"][0]))
+        calls.clear()
+        PoseEstimator(template, model=loose, crop_size=64, refine="none", first_pass_layers=1).estimate(img, K)
+        assert calls == [(M, None)]
+        with pytest.raises(ValueError, match="first_pass_layers"):
+            PoseEstimator(template, model=loose, crop_size=64, first_pass_layers=-1)
+
     @pytest.mark.parametrize("kw", [{"retrieval_views": 0}, {"first_pass_points": 10 ** 6}, {"first_pass_points": 0}])
     def test_first_pass_points_off(self, template, kw):
         """Without retrieval, with 0 or with more points than the template: the first pass is the whole template."""
