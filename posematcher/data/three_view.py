@@ -6,6 +6,10 @@ uniformly among the other views of that object whose rotation differs from the q
 [5, 25] degrees (high co-visibility), the negative T- uniformly among the 5 views farthest in viewpoint (camera
 direction seen from the object: the other side of the object, low co-visibility). From each template ``M = 2048`` pixels of the visible mask are sampled and back-projected with
 the template depth into the object frame (``template_pts3d``; ``template_kpts`` are where features are sampled).
+``extra_templates = n`` (not in the paper) adds n more templates after T+ and T-, views near the query
+(:func:`sample_extra`), for an object cloud like the estimator's second pass; they are drawn and augmented with a
+generator of their own, after the query, so the rest of a sample is the one without them (only the ground truth,
+which searches every template's points, changes).
 
 Ground truth (LoFTR / OnePose++ style): for each query coarse cell (stride 8, row-major; its centre in the query
 crop is ``(8 j + 3.5, 8 i + 3.5)``) the surface point seen there is back-projected from the query depth, and
@@ -112,6 +116,10 @@ def sample_extra(angles_deg: np.ndarray, rng: np.random.Generator, n: int, max_d
     """``n`` distinct indices drawn uniformly among the views within ``max_deg`` of the query (rotation angle),
     never one of ``exclude``; when fewer lie within, the nearest remaining views fill up (fewer than ``n`` only when
     the object has fewer views)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"n: expected an int >= 0, got {n!r}")
+    if isinstance(max_deg, bool) or not isinstance(max_deg, (int, float)) or not 0 < max_deg <= 180:
+        raise ValueError(f"max_deg: expected degrees in (0, 180], got {max_deg!r}")
     a = np.asarray(angles_deg, np.float64).copy()
     a[list(exclude)] = np.nan
     cand = np.flatnonzero(a <= max_deg)
@@ -351,7 +359,8 @@ class ThreeViewConfig:
         if isinstance(self.extra_templates, bool) or not isinstance(self.extra_templates, int) \
                 or self.extra_templates < 0:
             raise ValueError(f"extra_templates: expected an int >= 0, got {self.extra_templates!r}")
-        if not 0 < self.extra_max_deg <= 180:
+        if isinstance(self.extra_max_deg, bool) or not isinstance(self.extra_max_deg, (int, float)) \
+                or not 0 < self.extra_max_deg <= 180:
             raise ValueError(f"extra_max_deg: expected degrees in (0, 180], got {self.extra_max_deg!r}")
 
     @classmethod
@@ -395,6 +404,11 @@ class ThreeViewDataset(Dataset):
         if not self.instances:
             raise ValueError(f"{self.bop.split_dir}: no object with two or more usable views "
                              f"(visib_fract >= {self.cfg.min_visib_fract}, >= {self.cfg.min_px} px)")
+        need = 3 + self.cfg.extra_templates
+        if self.cfg.extra_templates and any(len(g) < need for g in self.groups.values()):
+            few = sorted(o for o, g in self.groups.items() if len(g) < need)
+            raise ValueError(f"extra_templates: {self.cfg.extra_templates} extra templates need >= {need} usable "
+                             f"views of every object (query, T+, T- and the extras); objects {few[:10]} have fewer")
         self.diameters = {o: self.bop.diameter(o) for o in self.groups}
         self._materials = materials
         self._bg = None
@@ -443,41 +457,26 @@ class ThreeViewDataset(Dataset):
         cfg = self.cfg
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])
         qi, pi, ni, ang = self.sample_indices(index, rng)
-        picked = [qi, pi, ni]
-        if cfg.extra_templates:
-            g = self.groups[self.instances[qi].obj_id]
-            pos = [int(np.flatnonzero(g == k)[0]) for k in picked]
-            picked += [int(g[e]) for e in sample_extra(ang, rng, cfg.extra_templates, cfg.extra_max_deg, pos)]
-        views = [self.instances[k] for k in picked]
+        views = [self.instances[k] for k in (qi, pi, ni)]
         Rc = random_rotation(rng)    # always drawn, so that switching the change off leaves the rest identical
         if not (cfg.augment and cfg.canonical_change):
             Rc = np.eye(3)
         Rs = apply_canonical_change(Rc, [v.R for v in views])
         diameter = self.diameters[views[0].obj_id]
 
-        # templates
-        Mt = cfg.points_per_template
-        Ht, Wt = cfg.template_size
+        # templates T+ and T-
         t_imgs, t_kpts, t_pts, t_mask, t_K = [], [], [], [], []
-        for v, R in zip(views[1:], Rs[1:]):
-            rgb, depth, mask = self._load(v)
-            uv, pts = sample_template_points(mask, depth, v.K, R, v.t, Mt, rng)
-            box = dzi_box(mask_to_box(mask), (Ht, Wt), None, pad=cfg.template_pad)
-            crop, Kc, A = crop_view(rgb, v.K, box, (Ht, Wt))
-            img = crop.astype(np.float32) / 255.0
-            if cfg.augment:
-                img = self._photometric(img, rng)
-            n = len(uv)
-            kp = np.zeros((Mt, 2))
-            p3 = np.zeros((Mt, 3))
-            kp[:n], p3[:n] = apply_affine(A, uv), pts
-            valid = np.zeros(Mt, bool)
-            valid[:n] = True
+
+        def add_template(v, R, gen):
+            img, kp, p3, valid, Kc = self._template(v, R, gen)
             t_imgs.append(img)
             t_kpts.append(kp)
             t_pts.append(p3)
             t_mask.append(valid)
             t_K.append(Kc)
+
+        for v, R in zip(views[1:], Rs[1:]):
+            add_template(v, R, rng)
 
         # query
         q, Rq = views[0], Rs[0]
@@ -493,12 +492,23 @@ class ThreeViewDataset(Dataset):
         if cfg.augment and cfg.inplane_rot_deg > 0:
             # roll the query camera about its optical axis: the crop rotated about its centre, the pose and K
             # of that rolled camera (the ground truth below follows the composed affine)
-            ang = rng.uniform(-cfg.inplane_rot_deg, cfg.inplane_rot_deg)
-            crop, Kq, A, Rz = roll_crop(rgb, Kq, A, ang, (H, W))
+            roll = rng.uniform(-cfg.inplane_rot_deg, cfg.inplane_rot_deg)
+            crop, Kq, A, Rz = roll_crop(rgb, Kq, A, roll, (H, W))
             Rq_cam, tq_cam = Rz @ Rq, Rz @ tq_cam
         img = crop.astype(np.float32) / 255.0
         if cfg.augment:
             img = self._photometric(img, rng)
+        if cfg.extra_templates:
+            # more views near the query, from a generator of their own: the draws above are those without them
+            gx = np.random.default_rng([self.seed, self.epoch, int(index), 1])
+            g = self.groups[q.obj_id]
+            pos = [self._pos_in_group[k][1] for k in (qi, pi, ni)]
+            extra = [self.instances[int(g[e])] for e in sample_extra(ang, gx, cfg.extra_templates,
+                                                                       cfg.extra_max_deg, pos)]
+            for v, R in zip(extra, apply_canonical_change(Rc, [v.R for v in extra])):
+                add_template(v, R, gx)
+                Rs.append(R)
+            views += extra
         pts_all = np.concatenate(t_pts, 0)
         valid_all = np.concatenate(t_mask, 0)
         gt = query_ground_truth(pts_all, valid_all, Rq, q.t, q.K, A, depth, mask, (H, W), cfg.stride,
@@ -527,6 +537,27 @@ class ThreeViewDataset(Dataset):
             "template_R": f32(np.stack(Rs[1:])), "template_t": f32(np.stack([v.t for v in views[1:]])),
             "template_K": f32(np.stack(t_K)),
         }
+
+    def _template(self, v: BopInstance, R: np.ndarray, rng: np.random.Generator) -> tuple:
+        """One template of a sample: (crop float32 [Ht, Wt, 3], keypoints [Mt, 2], points [Mt, 3], valid [Mt],
+        K of the crop) of view ``v`` with the object rotation ``R`` (after the canonical change)."""
+        cfg = self.cfg
+        Mt = cfg.points_per_template
+        Ht, Wt = cfg.template_size
+        rgb, depth, mask = self._load(v)
+        uv, pts = sample_template_points(mask, depth, v.K, R, v.t, Mt, rng)
+        box = dzi_box(mask_to_box(mask), (Ht, Wt), None, pad=cfg.template_pad)
+        crop, Kc, A = crop_view(rgb, v.K, box, (Ht, Wt))
+        img = crop.astype(np.float32) / 255.0
+        if cfg.augment:
+            img = self._photometric(img, rng)
+        n = len(uv)
+        kp = np.zeros((Mt, 2))
+        p3 = np.zeros((Mt, 3))
+        kp[:n], p3[:n] = apply_affine(A, uv), pts
+        valid = np.zeros(Mt, bool)
+        valid[:n] = True
+        return img, kp, p3, valid, Kc
 
     def _photometric(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         c = self.cfg

@@ -114,7 +114,8 @@ class EstimatorConfig:
             random-weights case 67-69 of 69 matches agree); not validated on trained weights yet.
         retrieval_views: 0 (default, the paper): match against the whole template.  ``k > 0``: two passes (an
             extension, not in the paper) -- the first over the whole template scores each reference view by the
-            summed pruning confidence (``obj_score``) of its points that survive the pruning, the second
+            summed pruning confidence (``obj_score``) of its points that survive the pruning (with
+            ``first_pass_layers``: its points that layer ran on, by that layer's pruning score), the second
             matches the query against the points of the ``k`` best views only (the template's point budget
             over ``k`` views: a density close to training's two templates, and fewer look-alike points from
             far views competing in the dual softmax).  Costs a second, smaller forward pass.  With rotated copies
@@ -323,6 +324,9 @@ class PoseEstimator:
                              "overrides={'fine': {'enabled': True}}; trained weights must have it)")
         if config.refine == "3d" and model.refiner is None:
             raise ValueError("refine: '3d' needs the 3D refiner (network config refiner.enabled = True)")
+        if config.first_pass_layers >= len(model.layers):
+            raise ValueError(f"first_pass_layers: expected 0 (the whole network) or fewer than the network's "
+                             f"{len(model.layers)} IO-Layers, got {config.first_pass_layers}")
         self.model = model.eval()
         self._obj = template.to_batch()
         self._cache: dict | None = None
@@ -394,8 +398,9 @@ class PoseEstimator:
 
     def _first_pass(self, crop: np.ndarray) -> dict:
         """The network on ``crop`` against the template's first-pass points (the whole template, or the
-        ``first_pass_points`` subset with view retrieval); ``pred["point_idx"]``: the template indices of the
-        points it ran on (absent for the whole template)."""
+        ``first_pass_points`` subset with view retrieval; with retrieval and ``first_pass_layers``, stopped after
+        that many IO-Layers: no matches then, only what :meth:`view_scores` and the second pass need);
+        ``pred["point_idx"]``: the template indices of the points it ran on (absent for the whole template)."""
         x = _crop_tensor(crop)
         sub = self._first_pass_subset()
         cfg = self.config
@@ -466,7 +471,8 @@ class PoseEstimator:
 
     def view_scores(self, pred: dict) -> torch.Tensor:
         """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a
-        forward's output on the template, or on its points ``pred["point_idx"]``)."""
+        forward's output on the template, or on its points ``pred["point_idx"]``; of a forward stopped early: the
+        points its last layer ran on, with that layer's pruning score)."""
         kept = pred["kept_idx"][0]
         if "point_idx" in pred:
             kept = pred["point_idx"][kept]

@@ -88,7 +88,8 @@ class TrainConfig:
         inplane_rot_deg: the query camera is rolled about its optical axis by U(-this, this) degrees
             (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's sampling, no roll).
         extra_templates: more templates per sample beside T+ and T-, views within ``extra_max_deg`` of the query
-            (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's two templates).
+            (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's two templates); the validation samples
+            get them too, so validation figures compare only between runs with the same value.
         extra_max_deg: the angle (degrees) within which those views are drawn.
         channels_last: model and images in channels-last memory format (CPU convolutions).
         num_workers: DataLoader worker processes (0 = load in the training process).

@@ -61,6 +61,9 @@ class TestViews:
         assert set(sample_extra(a, rng, 2, 11.0, exclude=(0,))) == {1, 8}
         assert set(sample_extra(a, rng, 2, 5.0, exclude=(0,))) == {1, 8}
         assert sorted(sample_extra(a, rng, 20, 45.0, exclude=(0,))) == list(range(1, 9))
+        for bad in (dict(n=-1), dict(n=1.5), dict(max_deg=0.0), dict(max_deg=float("nan"))):
+            with pytest.raises(ValueError, match=next(iter(bad))):
+                sample_extra(a, rng, **{"n": 2, "max_deg": 45.0, **bad})
 
 
 class TestBackProjection:
@@ -313,6 +316,15 @@ class TestDataset:
                 assert np.allclose(extra, np.sort(rest)[:3], atol=1e-3), (picked, np.sort(rest)[:4])
             extra_gt += int((s["gt_match"] >= 2 * Mt).sum())
         assert extra_gt > 0                    # near views share the query's surface: some cells match their points
+        # the extras come from a generator of their own: the rest of the sample is the one without them
+        plain = ThreeViewDataset(small_cache, CFG.__class__(**{**CFG.__dict__, "canonical_change": False}))
+        a, b = plain[25], ds[25]
+        for k in ("image", "K", "R", "t", "R_init", "t_init", "gt_offset_2d", "gt_zoom"):
+            assert torch.equal(a[k], b[k]), k
+        for k in ("template_images", "template_kpts", "template_pts3d", "template_mask", "template_R"):
+            assert torch.equal(a[k], b[k][:2]), k
+        with pytest.raises(ValueError, match="extra_templates: 98 extra templates need >= 101 usable views"):
+            ThreeViewDataset(small_cache, CFG.__class__(**{**CFG.__dict__, "extra_templates": 98}))
         with pytest.raises(ValueError, match="extra_templates"):
             CFG.__class__(extra_templates=-1)
         with pytest.raises(ValueError, match="extra_max_deg"):

@@ -484,13 +484,18 @@ class TestRetrieval:
 
         def fwd(data, **kw):
             calls.append((data["obj_pts3d"].shape[1], kw.get("layers")))
-            return real_fwd(data, **kw)
+            out = real_fwd(data, **kw)
+            feats.append((data.get("image_feats"), out.get("backbone_feats")))
+            return out
+
+        feats = []
 
         monkeypatch.setattr(loose, "forward", fwd)
         img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
         est.estimate(img, K)
         M = template.num_points
         assert calls[0] == (M, 1) and calls[1][1] is None and calls[1][0] < M
+        assert all(a is b for a, b in zip(feats[1][0], feats[0][1]))       # pass 2 reuses pass 1's backbone output
         pred = est._first_pass(img)
         assert pred["obj_score"].shape == (1, M) and "match_idx_o" not in pred
         v = est.view_scores(pred)
@@ -500,6 +505,8 @@ class TestRetrieval:
         assert calls == [(M, None)]
         with pytest.raises(ValueError, match="first_pass_layers"):
             PoseEstimator(template, model=loose, crop_size=64, first_pass_layers=-1)
+        with pytest.raises(ValueError, match="first_pass_layers: expected 0 .* fewer than the network's 3"):
+            PoseEstimator(template, model=loose, crop_size=64, first_pass_layers=3)
 
     @pytest.mark.parametrize("kw", [{"retrieval_views": 0}, {"first_pass_points": 10 ** 6}, {"first_pass_points": 0}])
     def test_first_pass_points_off(self, template, kw):
