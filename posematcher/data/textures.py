@@ -35,17 +35,10 @@ TEXTURE_KINDS = ("noise", "stripes", "checker", "dots", "material", "mix")
 
 
 def package_dir(module: str) -> Path | None:
-    """Folder of an installed (possibly namespace) package without importing it; None if not installed."""
-    try:
-        spec = importlib.util.find_spec(module)
-    except (ImportError, ValueError):
-        return None
-    if spec is None:
-        return None
-    locs = list(spec.submodule_search_locations or [])
-    if locs:
-        return Path(locs[0])
-    return Path(spec.origin).parent if spec.origin else None
+    """Folder of an installed (possibly namespace) package without importing it (a namespace package's first);
+    None if not installed."""
+    dirs = _package_dirs(module)
+    return dirs[0] if dirs else None
 
 
 def _package_dirs(module: str) -> list[Path]:
