@@ -14,6 +14,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -27,7 +28,7 @@ from .bop import BopWriter, mask_bbox, write_detections, write_json
 from .geometry import check_K, fibonacci_sphere, look_at, random_rotation
 from .objects import HOPE_OBJECTS, ObjectModel, ObjectRef, load_object, select
 from .render import BackgroundSampler, Light, Renderer, random_light
-from .textures import evaluation_texture_paths
+from .textures import evaluation_texture_paths, print_texture
 from .three_view import distance_for_span
 
 __all__ = ["LINEMOD_K", "render_training_set", "make_benchmark", "make_hope_benchmark", "default_K",
@@ -80,9 +81,14 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                         inplane_jitter_deg: float = 10.0, size: tuple[int, int] = (640, 480),
                         K: np.ndarray | None = None, span_px: tuple[float, float] = (150.0, 400.0), seed: int = 0,
                         rgb_ext: str = ".jpg", limit: int | None = None, progress: bool = True,
-                        overwrite: bool = False, log: Callable[[str], None] | None = None) -> dict:
+                        overwrite: bool = False, log: Callable[[str], None] | None = None,
+                        print_textures: float = 0.0) -> dict:
     """Renders ``objects`` (a :func:`~posematcher.data.objects.select` spec or refs) into a BOP ``train_pbr``
     cache at ``out`` (scene id = obj id). Returns a summary dict (also written to ``dataset_info.json``).
+
+    ``print_textures``: the fraction (in [0, 1]) of the procedurally textured objects whose texture becomes a
+    packaging-like print (:func:`~posematcher.data.textures.print_texture`: text, logos, colour blocks), drawn
+    with a generator of its own, so 0 (default) renders exactly what it rendered before the option existed.
 
     Objects that fail to load are skipped with a message (their obj id stays unused)."""
     refs = select(objects) if isinstance(objects, str) else list(objects)
@@ -96,6 +102,9 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                       stacklevel=2)
     if views < 2:
         raise ValueError(f"views: expected >= 2 views per object (the sampler needs pairs), got {views}")
+    if isinstance(print_textures, bool) or not isinstance(print_textures, (int, float)) \
+            or not 0.0 <= print_textures <= 1.0:
+        raise ValueError(f"print_textures: expected a fraction in [0, 1], got {print_textures!r}")
     W, H = int(size[0]), int(size[1])
     K = default_K(W, H) if K is None else check_K(K)
     out = Path(out)
@@ -108,7 +117,7 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
     writer = BopWriter(out, "train_pbr", rgb_ext=rgb_ext)
     dirs = fibonacci_sphere(views)
     t0 = time.perf_counter()
-    n_frames, skipped, per_source = 0, [], {}
+    n_frames, skipped, per_source, n_print = 0, [], {}, 0
     bar = _progress(len(refs) * views, "render", progress)
     try:
         for k, ref in enumerate(refs):
@@ -123,6 +132,11 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                 continue
             for note in obj.notes:
                 log(f"{ref.name}: {note}")
+            if print_textures > 0 and obj.texture_mode == "triplanar":
+                gp = np.random.default_rng([seed, obj_id, 2])
+                if gp.random() < print_textures:
+                    obj = dataclasses.replace(obj, texture=print_texture(gp, 256))
+                    n_print += 1
             writer.write_models([obj], [obj_id])
             base_roll = rng.uniform(0.0, 360.0)
             for im_id, d in enumerate(dirs):
@@ -143,6 +157,8 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
     summary = {"kind": "posematcher training render cache", "objects": per_source, "frames": n_frames,
                "views_per_object": views, "size": [W, H], "seed": seed, "skipped": skipped,
                "seconds": round(time.perf_counter() - t0, 1)}
+    if print_textures > 0:
+        summary["print_textures"] = {"fraction": float(print_textures), "objects": n_print}
     _write_info(out, {"train_pbr": summary})
     return summary
 

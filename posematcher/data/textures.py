@@ -28,7 +28,7 @@ import numpy as np
 __all__ = [
     "package_dir", "material_image_paths", "evaluation_texture_paths", "HELD_OUT_TEXTURE_SHA256",
     "load_material_images", "value_noise", "noise_texture", "stripes_texture",
-    "checker_texture", "dots_texture", "material_texture", "procedural_texture", "TEXTURE_KINDS",
+    "checker_texture", "dots_texture", "print_texture", "material_texture", "procedural_texture", "TEXTURE_KINDS",
 ]
 
 TEXTURE_KINDS = ("noise", "stripes", "checker", "dots", "material", "mix")
@@ -166,6 +166,46 @@ def dots_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     return img
 
 
+_FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_PLAIN, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
+          cv2.FONT_HERSHEY_TRIPLEX, cv2.FONT_HERSHEY_COMPLEX_SMALL, cv2.FONT_HERSHEY_SCRIPT_SIMPLEX,
+          cv2.FONT_HERSHEY_SCRIPT_COMPLEX)
+_LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789&%"
+
+
+def print_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """Printed packaging: a background colour, colour blocks and bands, logo-like shapes (discs, rings, polygons,
+    stars) and lines of random text in the eight Hershey fonts at random sizes, turned by a multiple of 90 degrees
+    (the HOPE objects are boxes, cans and bottles with text, logos and photos)."""
+    cols = [tuple(int(v) for v in c * 255) for c in _palette(rng, 6)]
+    img = np.empty((size, size, 3), np.uint8)
+    img[:] = cols[0]
+    for _ in range(int(rng.integers(1, 5))):                       # blocks and bands
+        x0, y0 = int(rng.integers(0, size)), int(rng.integers(0, size))
+        w, h = int(rng.integers(size // 8, size)), int(rng.integers(size // 12, size // 2))
+        cv2.rectangle(img, (x0 - w // 2, y0 - h // 2), (x0 + w // 2, y0 + h // 2), cols[int(rng.integers(1, 6))], -1)
+    for _ in range(int(rng.integers(1, 4))):                       # logos
+        c = (int(rng.integers(0, size)), int(rng.integers(0, size)))
+        r = int(rng.integers(size // 16, size // 4))
+        col = cols[int(rng.integers(1, 6))]
+        kind = int(rng.integers(0, 3))
+        if kind == 0:
+            cv2.circle(img, c, r, col, -1 if rng.random() < 0.6 else int(rng.integers(2, 8)), lineType=cv2.LINE_AA)
+        else:
+            n = int(rng.integers(3, 9))
+            a = rng.uniform(0, 2 * np.pi) + np.arange(2 * n if kind == 2 else n) * np.pi / (n if kind == 2 else n / 2)
+            rad = np.where(np.arange(len(a)) % 2, r * rng.uniform(0.35, 0.6), r) if kind == 2 else np.full(len(a), r)
+            pts = np.stack([c[0] + rad * np.cos(a), c[1] + rad * np.sin(a)], 1).astype(np.int32)
+            cv2.fillPoly(img, [pts], col, lineType=cv2.LINE_AA)
+    for _ in range(int(rng.integers(2, 10))):                      # text
+        word = "".join(_LETTERS[int(i)] for i in rng.integers(0, len(_LETTERS), int(rng.integers(2, 12))))
+        scale = float(rng.uniform(0.4, 2.5)) * size / 256
+        col = cols[int(rng.integers(1, 6))]
+        cv2.putText(img, word, (int(rng.integers(-size // 4, size)), int(rng.integers(size // 12, size))),
+                    _FONTS[int(rng.integers(0, len(_FONTS)))], scale, col, max(1, int(rng.integers(1, 4) * scale)),
+                    cv2.LINE_AA)
+    return np.ascontiguousarray(np.rot90(img, int(rng.integers(0, 4))))
+
+
 def material_texture(rng: np.random.Generator, size: int = 256,
                      materials: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """A random material image, randomly cropped, rotated by a multiple of 90 degrees and hue/saturation shifted.
@@ -191,7 +231,8 @@ def material_texture(rng: np.random.Generator, size: int = 256,
 
 def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | None = None,
                        materials: Sequence[np.ndarray] | None = None) -> np.ndarray:
-    """A texture [size, size, 3] uint8 of ``kind`` (one of ``TEXTURE_KINDS``; random if None)."""
+    """A texture [size, size, 3] uint8 of ``kind`` (one of ``TEXTURE_KINDS`` or ``"print"``, see
+    :func:`print_texture`; random among ``TEXTURE_KINDS`` if None)."""
     if kind is None:
         kind = TEXTURE_KINDS[int(rng.integers(0, len(TEXTURE_KINDS)))]
     if kind == "noise":
@@ -202,6 +243,8 @@ def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | No
         return checker_texture(rng, size)
     if kind == "dots":
         return dots_texture(rng, size)
+    if kind == "print":
+        return print_texture(rng, size)
     if kind == "material":
         return material_texture(rng, size, materials)
     if kind == "mix":
@@ -210,4 +253,4 @@ def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | No
         m = value_noise(rng, size, size, octaves=3)[..., None]
         m = np.clip((m - 0.5) * rng.uniform(2, 12) + 0.5, 0, 1)
         return (a * m + b * (1 - m)).astype(np.uint8)
-    raise ValueError(f"kind: expected one of {TEXTURE_KINDS} or None, got {kind!r}")
+    raise ValueError(f"kind: expected one of {TEXTURE_KINDS + ('print',)} or None, got {kind!r}")

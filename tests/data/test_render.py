@@ -166,3 +166,33 @@ class TestRandomScene:
         a = BackgroundSampler(materials=()).sample(np.random.default_rng(5), 32, 32)
         b = BackgroundSampler(materials=()).sample(np.random.default_rng(5), 32, 32)
         assert (a == b).all()
+
+
+class TestPrintTextures:
+    def test_render_cache_with_print_textures(self, gl, mesh_files, tmp_path):
+        """print_textures = 1: every procedurally textured object gets a print texture (its own generator: the
+        poses are those of the default cache, only the appearance changes); 0 is the default cache."""
+        import json
+
+        from posematcher.data.bop import BopDataset
+        from posematcher.data.generate import render_training_set
+        from posematcher.data.objects import ObjectRef
+
+        refs = [ObjectRef(f"file/{p.stem}", "file", p, 1.0) for p in mesh_files]
+        K = np.array([[150.0, 0.0, 63.5], [0.0, 150.0, 63.5], [0.0, 0.0, 1.0]])
+        kw = dict(views=3, size=(128, 128), K=K, span_px=(60.0, 100.0), seed=1, rgb_ext=".png", progress=False)
+        base = render_training_set(refs, tmp_path / "a", **kw)
+        zero = render_training_set(refs, tmp_path / "b", print_textures=0.0, **kw)
+        prn = render_training_set(refs, tmp_path / "c", print_textures=1.0, **kw)
+        assert "print_textures" not in base and prn["print_textures"] == {"fraction": 1.0, "objects": len(refs)}
+        da, db, dc = (BopDataset(tmp_path / n, split="train_pbr") for n in "abc")
+        for sid in (1, 2):
+            for im in range(3):
+                ra, rb, rc = (d.read_rgb(sid, im) for d in (da, db, dc))
+                assert np.array_equal(ra, rb)                         # 0: the default cache
+                assert not np.array_equal(ra, rc)                     # another texture
+            ga = json.loads((tmp_path / "a" / "train_pbr" / f"{sid:06d}" / "scene_gt.json").read_text())
+            gc = json.loads((tmp_path / "c" / "train_pbr" / f"{sid:06d}" / "scene_gt.json").read_text())
+            assert ga == gc                                           # the same poses
+        with pytest.raises(ValueError, match="print_textures"):
+            render_training_set(refs, tmp_path / "d", print_textures=1.5, **kw)
