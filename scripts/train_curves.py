@@ -1,11 +1,11 @@
 #!/usr/bin/env python
 """Learning-curve table of training runs at equal steps: window means of loss columns from committed step logs.
 
-    python scripts/train_curves.py [--window 400] RUN_LOG:LABEL:COL,COL ... 
+    python scripts/train_curves.py [--window N] RUN_LOG:LABEL:COL,COL ...
 
 e.g. (docs/training.md, "Session 6"):
 
-    python scripts/train_curves.py --window 400 train_runs/s6A/log_every10.csv:A:loss_c,loss_p \\
+    python scripts/train_curves.py --window 345 train_runs/s6A/log_every10.csv:A:loss_c,loss_p \\
         train_runs/s6B/log_every10.csv:B:loss_c posematcher/weights/cpu_small.log_every100.csv:shipped:loss_c
 
 A window holds the logged rows with lo < step <= hi (every 10th or every 100th step of each run, as committed); the
