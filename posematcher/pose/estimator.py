@@ -360,13 +360,12 @@ class PoseEstimator:
             tm["crop"] += (time.perf_counter() - t0) * 1e3
         first: list = [None] * len(hyps)
         k = cfg.retrieval_views
-        retrieval = 0 < k < self.template.num_views
         n_roll = self._n_rolls
         # (query hypothesis, template roll): the candidates of the second pass; roll None = any view
         jobs: list[tuple[int, int | None]] = [(j, None) for j in range(len(hyps))]
         n_pairs = len(hyps) * n_roll
         n_cand = n_pairs if cfg.rotation_candidates == 0 else min(cfg.rotation_candidates, n_pairs)
-        if retrieval and (n_cand < len(hyps) or n_roll > 1):
+        if self._retrieval and (n_cand < len(hyps) or n_roll > 1):
             # the first pass of every hypothesis; the second pass, PnP and refinement only for the n_cand
             # candidates with the best retrieval score (summed score of the k best views; with rotated copies
             # in the template, of the k best views of one roll: a candidate is a query rotation and a roll)
@@ -405,7 +404,7 @@ class PoseEstimator:
         sub = self._first_pass_subset()
         cfg = self.config
         kw = {}
-        if cfg.first_pass_layers and 0 < cfg.retrieval_views < self.template.num_views:
+        if cfg.first_pass_layers and self._retrieval:
             kw["layers"] = cfg.first_pass_layers       # the first pass only ranks the views: stop early
         with torch.inference_mode(), self._autocast():
             if sub is None:
@@ -420,7 +419,7 @@ class PoseEstimator:
         whole template (no retrieval, ``first_pass_points`` 0 or >= the template's points)."""
         cfg = self.config
         M = self.template.num_points
-        if not (0 < cfg.retrieval_views < self.template.num_views and 0 < cfg.first_pass_points < M):
+        if not (self._retrieval and 0 < cfg.first_pass_points < M):
             return None
         use_cache = self._caching()
         if self._sub is None or bool(self._sub[2]) != use_cache or (
@@ -444,7 +443,7 @@ class PoseEstimator:
         t0 = time.perf_counter()
         pred = self._first_pass(crop) if pred1 is None else pred1
         sel = None
-        if 0 < cfg.retrieval_views < self.template.num_views:
+        if self._retrieval:
             tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
             sel = self.retrieve_points(pred, cfg.retrieval_views, roll)
             feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
@@ -499,6 +498,11 @@ class PoseEstimator:
         sr = scores.view(-1, n)[:, roll]
         v = torch.topk(sr, min(k, sr.shape[0]))
         return v.values, v.indices * n + roll
+
+    @property
+    def _retrieval(self) -> bool:
+        """Whether the estimator runs two passes (``retrieval_views`` fewer than the template's views)."""
+        return 0 < self.config.retrieval_views < self.template.num_views
 
     @property
     def _n_rolls(self) -> int:
