@@ -652,6 +652,12 @@ void define(py::module_& m) {
            }),
            py::arg("points"), py::arg("leaf_size") = static_cast<int>(pm::PointIndex::kDefaultLeafSize))
       .def_property_readonly("num_points", &pm::PointIndex::size)
+      .def_property_readonly_static(
+          "kGridMinPoses", [](const py::object&) { return pm::PointIndex::kGridMinPoses; },
+          "grid=-1: the cell grid from this many poses on.")
+      .def_property_readonly_static(
+          "kOuterMinQueries", [](const py::object&) { return pm::PointIndex::kOuterMinQueries; },
+          "grid=-1: the outer grid (queries in empty space) too from this many queries (poses x points) on.")
       .def_property_readonly(
           "points",
           [](const pm::PointIndex& self) {
@@ -696,7 +702,8 @@ void define(py::module_& m) {
           py::arg("R_est"), py::arg("t_est"), py::arg("R_gt"), py::arg("t_gt"), py::arg("num_threads") = 0,
           py::arg("grid") = -1,
           "(R_est [K, 3, 3], t_est [K, 3], R_gt [K, 3, 3], t_gt [K, 3], num_threads=0, grid=-1) -> ADD-S [K] float64\n"
-          "(grid: -1 the cell grid from PointIndex.kGridMinPoses poses on, 0 the tree only, 1 the grid).")
+          "(grid: -1 the cell grid from PointIndex.kGridMinPoses poses on and the outer grid from\n"
+          "PointIndex.kOuterMinQueries poses x points on, 0 the tree only, 1 both grids).")
       .def(
           "add",
           [](const pm::PointIndex& self, const py::object& R_est, const py::object& t_est, const py::object& R_gt,

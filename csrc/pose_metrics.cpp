@@ -147,8 +147,9 @@ struct NNSearch {
 };
 
 // The cell grid of pose_metrics.h: cells of side h (the model points' median nearest-neighbour spacing) over the
-// model's box plus a margin; the cells within one cell of a model point are built, each keeping, as coordinates,
-// every point within r_c = d_c + h sqrt(3) of its centre (d_c: the centre's nearest distance).  For a query q in the
+// model's box plus a margin; the cells within three cells of a model point are built (fewer rings where that would
+// exceed 2^18 cells), each keeping, as coordinates, every point within r_c = d_c + h sqrt(3) of its centre (d_c: the
+// centre's nearest distance).  For a query q in the
 // cell, |q - centre| <= h sqrt(3) / 2, so its nearest point p* has |p* - q| <= d_c + h sqrt(3) / 2 and
 // |p* - centre| <= r_c: the list holds p*.  r_c is inflated by a relative 1e-9 and an absolute slack covering the
 // rounding of the cell lookup.  Cells not built, or with more than kCap points, send their queries to the tree.
@@ -157,12 +158,15 @@ struct CellGrid {
   static constexpr int64_t kMaxCells = int64_t{1} << 22;  // the dense cell table: 16 MB at most
   static constexpr int64_t kMaxBuilt = int64_t{1} << 18;  // built cells (their lists: <= 128 MB of indices)
   static constexpr int64_t kMaxStored = int64_t{1} << 23; // candidate coordinates kept: <= 192 MB
+  static constexpr int64_t kRing = 3;  // fine cells built within kRing cells of a model point (fewer if too many)
+  static constexpr int64_t kMaxOuterCells = int64_t{1} << 15;  // the outer grid's cells (all built)
+  static constexpr double kOuterSpacing = 4.0;                 // its cell side, in model spacings (at least)
   double lo[3] = {0, 0, 0};
   double inv_h = 0.0;
   int64_t n[3] = {0, 0, 0};
   std::vector<int32_t> id_of;   // [n0 n1 n2] dense cell -> built cell, -1 none
-  std::vector<int32_t> start;   // [built + 1] into x / y / z
-  std::vector<double> x, y, z;  // candidate coordinates, cell by cell
+  std::vector<int32_t> start;   // [built + 1]: cell id's candidates are start[id] .. start[id + 1] - 1
+  std::vector<double> xyz;      // candidate coordinates, cell by cell, each cell one block [x..., y..., z...]
 
   bool empty() const { return start.empty(); }
 
@@ -176,14 +180,22 @@ struct CellGrid {
   // Squared distance from q to the nearest candidate of built cell id.
   inline double nearest2(int32_t id, double qx, double qy, double qz) const {
     double m = std::numeric_limits<double>::infinity();
-    const int32_t b = start[id], e = start[id + 1];
-    const double *X = x.data(), *Y = y.data(), *Z = z.data();
+    const int32_t c = start[id + 1] - start[id];
+    const double* X = xyz.data() + 3 * static_cast<int64_t>(start[id]);
+    const double *Y = X + c, *Z = X + 2 * c;
 #pragma omp simd reduction(min : m)
-    for (int32_t j = b; j < e; ++j) {
+    for (int32_t j = 0; j < c; ++j) {
       const double d = sq(qx - X[j]) + sq(qy - Y[j]) + sq(qz - Z[j]);
       m = d < m ? d : m;
     }
     return m;
+  }
+
+  // Asks the cache for the start of cell id's block (the list of a query a few steps ahead).
+  inline void prefetch(int32_t id) const {
+    const char* p = reinterpret_cast<const char*>(xyz.data() + 3 * static_cast<int64_t>(start[id]));
+    const int64_t bytes = 24 * static_cast<int64_t>(start[id + 1] - start[id]);
+    for (int64_t o = 0; o < std::min<int64_t>(bytes, 1024); o += 64) __builtin_prefetch(p + o);
   }
 
   // The median distance from up to 128 points (evenly spread in tree order) to their nearest other point (> 0).
@@ -205,7 +217,10 @@ struct CellGrid {
   }
 
   // Builds the grid of `t` (left empty for tiny or degenerate models, where the tree alone is as fast).
-  void build(const PointIndex& t, int num_threads) {
+  // outer = false: the fine grid (cells of the model spacing, built within kRing cells of a model point);
+  // outer = true: the outer grid (coarser cells over the box plus half its extent, every cell built), which
+  // answers the queries that land in empty space, inside or around the model's box.
+  void build(const PointIndex& t, int num_threads, bool outer, int64_t budget) {
     const int64_t P = t.P_;
     if (P < 64) return;
     const Node& root = t.nodes_[0];
@@ -215,38 +230,56 @@ struct CellGrid {
       cmax = std::max({cmax, std::abs(root.lo[d]), std::abs(root.hi[d])});
     }
     if (!(emax > 0.0) || !(emax < 1e100) || !(cmax < 1e100)) return;
-    double h = spacing(t);
-    if (!(h > 1e-6 * emax)) return;
-    const double margin = 0.05 * emax;
+    const double h0 = spacing(t);
+    if (!(h0 > 1e-6 * emax)) return;
+    const double margin = (outer ? 0.5 : 0.05) * emax;
+    const int64_t max_cells = outer ? kMaxOuterCells : kMaxCells;
+    double h = h0;
+    if (outer) {  // at least kOuterSpacing model spacings, and no more than max_cells cells
+      double vol = 1.0;
+      for (int d = 0; d < 3; ++d) vol *= std::max(root.hi[d] - root.lo[d] + 2.0 * margin, h0);
+      h = std::max(kOuterSpacing * h0, std::cbrt(vol / static_cast<double>(max_cells)));
+    }
     for (;;) {  // coarser cells until the dense table fits
       int64_t total = 1;
       for (int d = 0; d < 3; ++d) {
         n[d] = static_cast<int64_t>(std::ceil((root.hi[d] - root.lo[d] + 2.0 * margin) / h)) + 1;
         total *= n[d];
       }
-      if (total <= kMaxCells) break;
+      if (total <= max_cells) break;
       h *= 1.25;
     }
     for (int d = 0; d < 3; ++d) lo[d] = root.lo[d] - margin;
     inv_h = 1.0 / h;
     const int64_t total = n[0] * n[1] * n[2];
-    // the cells within one cell of a model point
-    id_of.assign(static_cast<size_t>(total), -1);
     std::vector<int64_t> todo;
-    for (int64_t i = 0; i < P; ++i) {
-      const int64_t a = static_cast<int64_t>((t.x_[i] - lo[0]) * inv_h), b = static_cast<int64_t>((t.y_[i] - lo[1]) * inv_h),
-                    c = static_cast<int64_t>((t.z_[i] - lo[2]) * inv_h);
-      for (int64_t dc = -1; dc <= 1; ++dc)
-        for (int64_t db = -1; db <= 1; ++db)
-          for (int64_t da = -1; da <= 1; ++da) {
-            const int64_t aa = a + da, bb = b + db, cc = c + dc;
-            if (aa < 0 || bb < 0 || cc < 0 || aa >= n[0] || bb >= n[1] || cc >= n[2]) continue;
-            const int64_t id = (cc * n[1] + bb) * n[0] + aa;
-            if (id_of[id] == -1) {
-              id_of[id] = -2;
-              todo.push_back(id);
-            }
-          }
+    if (outer) {  // every cell
+      id_of.assign(static_cast<size_t>(total), -2);
+      todo.resize(static_cast<size_t>(total));
+      std::iota(todo.begin(), todo.end(), int64_t{0});
+    } else {  // the cells within kRing cells of a model point (fewer where that would be too many cells)
+      for (int64_t ring = kRing; ring >= 1; --ring) {
+        const int64_t limit = ring > 1 ? std::min(budget, kMaxBuilt) : kMaxBuilt;  // one ring whatever the budget
+        id_of.assign(static_cast<size_t>(total), -1);
+        todo.clear();
+        for (int64_t i = 0; i < P && static_cast<int64_t>(todo.size()) <= limit; ++i) {
+          const int64_t a = static_cast<int64_t>((t.x_[i] - lo[0]) * inv_h),
+                        b = static_cast<int64_t>((t.y_[i] - lo[1]) * inv_h),
+                        c = static_cast<int64_t>((t.z_[i] - lo[2]) * inv_h);
+          for (int64_t dc = -ring; dc <= ring; ++dc)
+            for (int64_t db = -ring; db <= ring; ++db)
+              for (int64_t da = -ring; da <= ring; ++da) {
+                const int64_t aa = a + da, bb = b + db, cc = c + dc;
+                if (aa < 0 || bb < 0 || cc < 0 || aa >= n[0] || bb >= n[1] || cc >= n[2]) continue;
+                const int64_t id = (cc * n[1] + bb) * n[0] + aa;
+                if (id_of[id] == -1) {
+                  id_of[id] = -2;
+                  todo.push_back(id);
+                }
+              }
+        }
+        if (static_cast<int64_t>(todo.size()) <= limit) break;
+      }
     }
     if (static_cast<int64_t>(todo.size()) > kMaxBuilt) {  // a huge model: the tree alone
       id_of.clear();
@@ -272,18 +305,18 @@ struct CellGrid {
       else lists[k].clear();
     }
     start.assign(1, 0);
+    int64_t stored = 0;
     for (int64_t k = 0; k < nb; ++k) {
-      if (!ok[k] || static_cast<int64_t>(x.size() + lists[k].size()) > kMaxStored) {
+      if (!ok[k] || stored + static_cast<int64_t>(lists[k].size()) > kMaxStored) {
         id_of[todo[k]] = -1;
         continue;
       }
       id_of[todo[k]] = static_cast<int32_t>(start.size() - 1);
-      for (const int32_t j : lists[k]) {
-        x.push_back(t.x_[j]);
-        y.push_back(t.y_[j]);
-        z.push_back(t.z_[j]);
-      }
-      start.push_back(static_cast<int32_t>(x.size()));
+      for (const int32_t j : lists[k]) xyz.push_back(t.x_[j]);
+      for (const int32_t j : lists[k]) xyz.push_back(t.y_[j]);
+      for (const int32_t j : lists[k]) xyz.push_back(t.z_[j]);
+      stored += static_cast<int64_t>(lists[k].size());
+      start.push_back(static_cast<int32_t>(stored));
     }
   }
 
@@ -388,13 +421,16 @@ struct LaneSearch {
 
 PointIndex::~PointIndex() = default;
 
-const CellGrid* PointIndex::cell_grid(int num_threads) const {
-  std::call_once(grid_once_, [&] {
+const CellGrid* PointIndex::cell_grid(int num_threads, bool outer, int64_t queries) const {
+  const int i = outer ? 1 : 0;
+  std::call_once(grid_once_[i], [&] {
     auto g = std::make_unique<CellGrid>();
-    g->build(*this, num_threads);
-    if (!g->empty()) grid_ = std::move(g);
+    // A cell costs about as much to build as 8 queries through the tree: the cell grid's rings are sized to the
+    // first call's work (at least one ring), and kept for later calls.
+    g->build(*this, num_threads, outer, std::max<int64_t>(queries / 8, 4096));
+    if (!g->empty()) grid_[i] = std::move(g);
   });
-  return grid_.get();
+  return grid_[i].get();
 }
 
 PointIndex::PointIndex(const double* pts, int64_t P, int leaf_size) : P_(P), leaf_size_(std::max(1, leaf_size)) {
@@ -496,7 +532,8 @@ void PointIndex::nearest(const double* queries, int64_t Q, double* dist, int64_t
 }
 
 double PointIndex::adds_range(const double* Re_p, const double* te_p, const double* Rg_p, const double* tg_p,
-                              int mode, double s2, int32_t begin, int32_t end, const CellGrid* grid) const {
+                              int mode, double s2, int32_t begin, int32_t end, const CellGrid* grid,
+                              const CellGrid* outer) const {
   constexpr int W = kLanes;
   const Eigen::Map<const Mat3> Re(Re_p), Rg(Rg_p);
   const Eigen::Map<const Vec3> te(te_p), tg(tg_p);
@@ -549,15 +586,43 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
       pq[2] = s.yz[m - 1];
       pd = std::sqrt(s.best[m - 1]);
     };
-    for (int32_t j = begin; j < end; ++j) {
-      if (grid != nullptr) {
+    // The grids' cells of all the queries first, then the scans, each asking the cache for the list a few
+    // queries ahead (the lists are ~1 KB blocks spread over tens of MB: without it each scan waits for memory).
+    thread_local std::vector<int32_t> cell_id;
+    thread_local std::vector<const CellGrid*> cell_grid;
+    thread_local std::vector<double> qv;
+    const int32_t nq = end - begin;
+    if (grid != nullptr || outer != nullptr) {
+      cell_id.resize(static_cast<size_t>(nq));
+      cell_grid.resize(static_cast<size_t>(nq));
+      qv.resize(static_cast<size_t>(3 * nq));
+      for (int32_t i = 0; i < nq; ++i) {
+        const int32_t j = begin + i;
         const double x = x_[j], y = y_[j], z = z_[j];
         const double v0 = A(0, 0) * x + A(0, 1) * y + A(0, 2) * z + b(0);
         const double v1 = A(1, 0) * x + A(1, 1) * y + A(1, 2) * z + b(1);
         const double v2 = A(2, 0) * x + A(2, 1) * y + A(2, 2) * z + b(2);
-        const int32_t id = grid->cell(v0, v1, v2);
+        qv[3 * i] = v0;
+        qv[3 * i + 1] = v1;
+        qv[3 * i + 2] = v2;
+        const CellGrid* found = nullptr;
+        int32_t id = grid != nullptr ? grid->cell(v0, v1, v2) : -1;
         if (id >= 0) {
-          sum += std::sqrt(grid->nearest2(id, v0, v1, v2));
+          found = grid;
+        } else if (outer != nullptr && (id = outer->cell(v0, v1, v2)) >= 0) {
+          found = outer;
+        }
+        cell_id[i] = id;
+        cell_grid[i] = found;
+      }
+    }
+    constexpr int32_t kAhead = 4;
+    for (int32_t i = 0; i < nq; ++i) {
+      const int32_t j = begin + i;
+      if (grid != nullptr || outer != nullptr) {
+        if (i + kAhead < nq && cell_grid[i + kAhead] != nullptr) cell_grid[i + kAhead]->prefetch(cell_id[i + kAhead]);
+        if (cell_grid[i] != nullptr) {
+          sum += std::sqrt(cell_grid[i]->nearest2(cell_id[i], qv[3 * i], qv[3 * i + 1], qv[3 * i + 2]));
           continue;
         }
       }
@@ -599,7 +664,9 @@ double PointIndex::adds_range(const double* Re_p, const double* te_p, const doub
 void PointIndex::adds(const double* R_est, const double* t_est, const double* R_gt, const double* t_gt, int64_t K,
                       double* out, int num_threads, int grid) const {
   if (K <= 0) return;
-  const CellGrid* gp = grid > 0 || (grid < 0 && K >= kGridMinPoses) ? cell_grid(num_threads) : nullptr;
+  const CellGrid* gp = grid > 0 || (grid < 0 && K >= kGridMinPoses) ? cell_grid(num_threads, false, K * P_) : nullptr;
+  const CellGrid* go =
+      grid > 0 || (grid < 0 && K * P_ >= kOuterMinQueries) ? cell_grid(num_threads, true, K * P_) : nullptr;
   std::vector<int> mode(static_cast<size_t>(K));
   std::vector<double> s2(static_cast<size_t>(K), 1.0);
   for (int64_t k = 0; k < K; ++k) {
@@ -627,7 +694,7 @@ void PointIndex::adds(const double* R_est, const double* t_est, const double* R_
     const int64_t k = task / nch, c = task % nch;
     part[task] = adds_range(R_est + 9 * k, t_est + 3 * k, R_gt + 9 * k, t_gt + 3 * k, mode[k], s2[k],
                             static_cast<int32_t>(c * kChunk), static_cast<int32_t>(std::min(P_, (c + 1) * kChunk)),
-                            gp);
+                            gp, go);
   }
   for (int64_t k = 0; k < K; ++k) {
     double s = 0.0;

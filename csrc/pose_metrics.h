@@ -23,11 +23,15 @@
 // squared distances overflow (|x| > ~1e150) give +inf errors, never a crash.
 //
 // With many poses (grid = -1, the default: K >= kGridMinPoses; 1: always; 0: never) ADD-S first builds a cell grid
-// over the model's box for the call: each cell keeps every point that can be the nearest neighbour of a query
-// inside it (the points within d_c + the cell's diagonal of its centre, d_c the centre's nearest distance), so a
-// query in a cell scans that short list instead of descending the tree; queries outside the grid, in cells whose
-// list would be long (empty space) or of non-orthogonal estimates take the tree.  Exact either way.  The grid is
-// built once per index, by the first call that wants it (thread-safe), and bounded (2^18 built cells, 2^23 stored candidates: ~350 MB at most, ~40 MB for 5000 points).
+// over the model's box: cells of the model's point spacing, built within three cells of a model point (fewer rings
+// where the first call's K P would not pay for them), each keeping every point that can be the nearest neighbour of
+// a query inside it (the points within d_c + the cell's diagonal of its centre, d_c the centre's nearest distance),
+// so a query in a cell scans that short list instead of descending the tree.  From kOuterMinQueries queries (K P)
+// on, or with grid = 1, an outer grid answers the queries the cell grid does not hold (empty space: estimates far
+// from the truth): coarser cells (4 model spacings at least, 2^15 cells at most) over the box grown by half its
+// extent, every cell built by the same rule.  Queries in neither (or in a cell whose list would exceed 128 points)
+// and non-orthogonal estimates take the tree.  Exact either way.  The grids are built once per index, by the first
+// call that wants them (thread-safe), and bounded (2^18 built cells, 2^23 stored candidates each).
 //
 // Threading: OpenMP over (pose, chunk of points) tasks; partial sums are reduced in a fixed order, so results
 // are bit-identical for every thread count.  Entry points never touch Python objects (callable without the GIL);
@@ -52,7 +56,8 @@ void pose_add(const double* points, int64_t P, const double* R_est, const double
 class PointIndex {
  public:
   static constexpr int kDefaultLeafSize = 32;
-  static constexpr int64_t kGridMinPoses = 16;   // grid = -1: the cell grid from this many poses on
+  static constexpr int64_t kGridMinPoses = 16;    // grid = -1: the cell grid from this many poses on
+  static constexpr int64_t kOuterMinQueries = int64_t{1} << 21;  // grid = -1: the outer grid too from K P >= this
 
   // points [P, 3] float64, P >= 1 (P < 2^31), leaf_size >= 1.  Copies the points.
   PointIndex(const double* points, int64_t P, int leaf_size = kDefaultLeafSize);
@@ -88,14 +93,16 @@ class PointIndex {
   int32_t build(int32_t lo, int32_t hi, std::vector<int32_t>& perm, const double* pts);
   // Sum of the ADD-S distances of one pose over the tree-ordered points [begin, end).
   double adds_range(const double* Re, const double* te, const double* Rg, const double* tg, int mode, double s2,
-                    int32_t begin, int32_t end, const CellGrid* grid) const;
+                    int32_t begin, int32_t end, const CellGrid* grid, const CellGrid* outer) const;
 
-  // The cell grid, built by the first adds call that wants it and kept (immutable once built).
-  const CellGrid* cell_grid(int num_threads) const;
+  // The cell grid (outer = false) or the outer grid (true), built by the first adds call that wants it and kept
+  // (immutable once built); nullptr where it does not apply.
+  // `queries` (K P of the first call) sizes the cell grid's rings.
+  const CellGrid* cell_grid(int num_threads, bool outer, int64_t queries) const;
 
   int64_t P_ = 0;
-  mutable std::once_flag grid_once_;
-  mutable std::unique_ptr<CellGrid> grid_;
+  mutable std::once_flag grid_once_[2];
+  mutable std::unique_ptr<CellGrid> grid_[2];
   int leaf_size_ = kDefaultLeafSize;
   std::vector<Node> nodes_;          // depth-first order, root first
   std::vector<double> x_, y_, z_;    // points in tree order (structure of arrays)

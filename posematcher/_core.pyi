@@ -36,6 +36,8 @@ def pose_adds(
 class PointIndex:
     """Exact KD-tree over points [P, 3] (copied to float64); immutable, thread-safe."""
 
+    kGridMinPoses: int  # grid=-1: the cell grid from this many poses on
+    kOuterMinQueries: int  # grid=-1: the outer grid too from this many poses x points on
     def __init__(self, points: npt.NDArray[np.floating], leaf_size: int = 32) -> None: ...
     @property
     def num_points(self) -> int: ...

@@ -320,6 +320,19 @@ class TestParity:
         index = _core.core.PointIndex(pts)
         np.testing.assert_allclose(index.adds(Re, te, Rg, tg), index.adds(Re, te, Rg, tg, grid=0), rtol=1e-12)
 
+    @pytest.mark.parametrize("case", ["near", "random"])
+    def test_outer_grid_large_call(self, case):
+        """A call of more than kOuterMinQueries (2^21) queries builds the cell grid with its full rings and the outer
+        grid: the speed issue's two pose distributions give the tree's values (the same nearest points)."""
+        assert 440 * 5000 >= _core.core.PointIndex.kOuterMinQueries
+        pts, Re, te, Rg, tg = pose_inputs(440, 5000, seed=31, noise_deg=6.0, noise_mm=5.0)
+        if case == "random":
+            Re = random_rotations(440, 32)
+            te = tg + np.random.default_rng(33).normal(size=(440, 3)) * 50
+        index = _core.core.PointIndex(pts)
+        np.testing.assert_allclose(index.adds(Re, te, Rg, tg), index.adds(Re, te, Rg, tg, grid=0), rtol=1e-12)
+        assert_close(index.adds(Re[:8], te[:8], Rg[:8], tg[:8]), adds_ref(pts, Re[:8], te[:8], Rg[:8], tg[:8]), 1000)
+
     @pytest.mark.parametrize("dtype", [np.float32, np.float64])
     def test_leaf_sizes_agree(self, dtype):
         pts, Re, te, Rg, tg = (a.astype(dtype) for a in pose_inputs(10, 500, seed=2))
