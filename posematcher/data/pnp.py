@@ -18,9 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PnPResult", "solve_pnp", "MIN_MATCHES"]
+__all__ = ["PnPResult", "solve_pnp", "MIN_MATCHES", "ROBUST_PX"]
 
 MIN_MATCHES = 4
+# The network's matches (coarse cell centres): the final robust refinement's Huber scale, pixels (chosen on the
+# validation benchmark; docs/training.md, "Session 7").
+ROBUST_PX = 4.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,13 +40,17 @@ class PnPResult:
 
 
 def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, confidence: float = 0.999,
-              refine_lm: bool = True, seed: int = 0, min_inliers: int = MIN_MATCHES) -> PnPResult:
+              refine_lm: bool = True, seed: int = 0, min_inliers: int = MIN_MATCHES, robust_px: float = 0.0,
+              robust_span: float = 2.0) -> PnPResult:
     """Pose from correspondences ``kpts2d [N, 2]`` (pixels of the image ``K`` belongs to) and ``pts3d [N, 3]``.
 
     Args:
         reproj_px: RANSAC inlier threshold (reprojection error, pixels).
         iterations, confidence: RANSAC settings.  refine_lm: Levenberg-Marquardt on the inliers.
         seed: OpenCV's RNG seed (reproducible RANSAC).  min_inliers: fewer is a failure.
+        robust_px: > 0: the chosen pose is refined once more by a Huber-loss least squares of the reprojection
+            errors (scale ``robust_px`` pixels) over the matches within ``robust_span * reproj_px`` of it, so
+            that matches just past the inlier threshold still count, down-weighted (0: off).
 
     Returns:
         :class:`PnPResult`; failures (fewer than 4 finite matches, RANSAC finding no consensus, a pose behind
@@ -68,6 +75,10 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
         raise ValueError(f"K: expected shape [3, 3], got {list(K.shape)}")
     if not reproj_px > 0:
         raise ValueError(f"reproj_px: expected > 0, got {reproj_px!r}")
+    if not robust_px >= 0:
+        raise ValueError(f"robust_px: expected >= 0 pixels (0: off), got {robust_px!r}")
+    if not robust_span >= 1:
+        raise ValueError(f"robust_span: expected >= 1 (times reproj_px), got {robust_span!r}")
     N = len(uv)
     inliers = np.zeros(N, bool)
     finite = np.isfinite(uv).all(1) & np.isfinite(X).all(1)
@@ -123,10 +134,42 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
     if best is None:
         return PnPResult(None, None, inliers, "PnP gave no finite pose in front of the camera")
     _, R, t, ok_ = best
+    if robust_px > 0:
+        R, t, ok_ = _robust_refine(x, u, K, R, t, ok_, reproj_px, robust_px, robust_span, min_inliers)
     if ok_.sum() < min_inliers:
         return PnPResult(None, None, inliers, f"PnP pose has only {int(ok_.sum())} inliers (< {min_inliers})")
     inliers[idx] = ok_
     return PnPResult(R, t, inliers, None)
+
+
+def _robust_refine(x, u, K, R, t, ok_, reproj_px, robust_px, robust_span, min_inliers):
+    """``(R, t, inliers)`` after the Huber refinement of :func:`solve_pnp` (the input pose where it fails: too few
+    matches in the span, a non-finite pose or one behind the camera, fewer than ``min_inliers`` inliers)."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    m = _reproj(x, u, R, t, K) <= robust_span * reproj_px
+    if m.sum() < max(MIN_MATCHES, min_inliers):
+        return R, t, ok_
+    xm, um = x[m], u[m]
+
+    def resid(v):
+        Rv, _ = cv2.Rodrigues(v[:3])
+        p = (xm @ Rv.T + v[3:]) @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = (p[:, :2] / p[:, 2:3] - um).ravel()
+        return np.where(np.isfinite(r), r, 1e6)
+
+    rv, _ = cv2.Rodrigues(R)
+    sol = least_squares(resid, np.r_[rv.ravel(), t], loss="huber", f_scale=float(robust_px), method="trf")
+    R2, _ = cv2.Rodrigues(sol.x[:3])
+    t2 = sol.x[3:].copy()
+    if not (np.isfinite(R2).all() and np.isfinite(t2).all()) or t2[2] <= 0:
+        return R, t, ok_
+    ok2 = _reproj(x, u, R2, t2, K) <= reproj_px
+    if ok2.sum() < min_inliers:
+        return R, t, ok_
+    return R2, t2, ok2
 
 
 def _planarity(x: np.ndarray) -> float:

@@ -74,6 +74,8 @@ class EvalConfig:
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None
     reproj_px: float | None = None          # None = the method's default
+    robust_px: float | None = None          # posematcher's final Huber PnP refinement, px (None = the estimator's)
+    subcell_temperature: float | None = None  # posematcher's sub-cell keypoints (None = the estimator's; 0 = off)
     seed: int = 0
     viz_dir: str | None = None
     viz_max: int = 5                        # per object
@@ -88,7 +90,8 @@ class EvalConfig:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
         from ..pose.estimator import WEIGHTS_SETTINGS, EstimatorConfig
 
-        given = {k: getattr(self, k) for k in WEIGHTS_SETTINGS if getattr(self, k) is not None}
+        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, "robust_px", "subcell_temperature")
+                 if getattr(self, k) is not None}
         EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
             raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
@@ -388,6 +391,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                         "precision": cfg.precision}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
+                for k in ("robust_px", "subcell_temperature"):
+                    if getattr(cfg, k) is not None:
+                        ecfg[k] = getattr(cfg, k)
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)
                 n_pts = tpl.num_points
             t_build += time.perf_counter() - t0

@@ -6,7 +6,7 @@ Build it with :func:`build_model`; :class:`PoseMatcher` documents the input/outp
 from .backbone import BasicBlock, ResNetFPN
 from .build import build_model
 from .coarse_matcher import CoarseMatcher
-from .corr_refine import correlation_refine
+from .corr_refine import coarse_expectation, correlation_refine
 from .config import (BackboneConfig, CoarseConfig, FineConfig, PoseMatcherConfig, RefinerConfig,
                      TransformerConfig)
 from .encoder_layer import EncoderLayer
@@ -26,5 +26,5 @@ __all__ = [
     "PoseMatcherConfig", "BackboneConfig", "TransformerConfig", "CoarseConfig", "FineConfig", "RefinerConfig",
     "ResNetFPN", "BasicBlock", "PositionEncodingSine2D", "PositionEncoding3D", "EncoderLayer", "IOLayer",
     "OnePoseLayer", "CoarseMatcher", "FinePreprocess", "FineMatcher", "Refiner3D", "PatchPnPNet",
-    "apply_refinement", "refinement_targets", "project_centroid", "correlation_refine",
+    "apply_refinement", "refinement_targets", "project_centroid", "correlation_refine", "coarse_expectation",
 ]

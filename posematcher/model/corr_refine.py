@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from ._utils import sample_windows, spatial_expectation
 
-__all__ = ["correlation_refine"]
+__all__ = ["correlation_refine", "coarse_expectation"]
 
 
 def correlation_refine(feat_f: torch.Tensor, size: tuple[int, int], centers: torch.Tensor, obj_feat: torch.Tensor,
@@ -66,3 +66,62 @@ def correlation_refine(feat_f: torch.Tensor, size: tuple[int, int], centers: tor
     e = spatial_expectation(sim / float(temperature), window)                          # [K, 3] normalised window
     half = (window // 2) * float(step_px)
     return c + e[:, :2] * half, e[:, 2] * half
+
+
+def coarse_expectation(feat_i: torch.Tensor, hw_c: tuple[int, int], stride: int, idx_i: torch.Tensor,
+                       feat_o: torch.Tensor, temperature: float = 0.1, scale: str = "cosine") -> torch.Tensor:
+    """Sub-cell keypoints of coarse matches from the coarse features themselves: for each match, the softmax of
+    its template point's similarity to the 3 x 3 query cells around the matched one (the matcher's similarity
+    over ``temperature``; cells off the grid left out), and the keypoint is the weighted mean of their centres.
+
+    Args:
+        feat_i: ``[Nc, C]`` the query cells' features after the last IO-Layer (row-major ``hc x wc`` grid).
+        hw_c: ``(hc, wc)``.  stride: cell size in crop pixels.
+        idx_i: ``[K]`` int64 matched query cells.  feat_o: ``[K, C]`` the matched points' features.
+        temperature: > 0 (the coarse matcher's, 0.1, by default).  scale: ``"cosine"`` | ``"sqrt_dim"``.
+
+    Returns:
+        ``[K, 2]`` float32 keypoints (crop pixels, within a cell of the matched cell's centre).
+
+    Example:
+        >>> f = torch.randn(16, 8); k = coarse_expectation(f, (4, 4), 8, torch.tensor([5]), f[5:6])
+        >>> k.shape
+        torch.Size([1, 2])
+    """
+    from ..grid import cell_centres
+
+    hc, wc = int(hw_c[0]), int(hw_c[1])
+    if not isinstance(feat_i, torch.Tensor) or feat_i.dim() != 2 or feat_i.shape[0] != hc * wc:
+        raise ValueError(f"feat_i: expected a float tensor [hc * wc, C] = [{hc * wc}, C], got "
+                         f"{list(feat_i.shape) if isinstance(feat_i, torch.Tensor) else type(feat_i).__name__}")
+    C = feat_i.shape[1]
+    if not isinstance(idx_i, torch.Tensor) or idx_i.dim() != 1 or idx_i.dtype != torch.int64:
+        raise ValueError(f"idx_i: expected an int64 tensor [K], got "
+                         f"{(list(idx_i.shape), idx_i.dtype) if isinstance(idx_i, torch.Tensor) else type(idx_i).__name__}")
+    K = idx_i.shape[0]
+    if not isinstance(feat_o, torch.Tensor) or tuple(feat_o.shape) != (K, C):
+        raise ValueError(f"feat_o: expected a float tensor [K, C] = [{K}, {C}], got "
+                         f"{list(feat_o.shape) if isinstance(feat_o, torch.Tensor) else type(feat_o).__name__}")
+    if K and (int(idx_i.min()) < 0 or int(idx_i.max()) >= hc * wc):
+        raise ValueError(f"idx_i: expected cells in [0, {hc * wc}), got {int(idx_i.min())}..{int(idx_i.max())}")
+    if not temperature > 0:
+        raise ValueError(f"temperature: expected > 0, got {temperature!r}")
+    if scale not in ("cosine", "sqrt_dim"):
+        raise ValueError(f"scale: expected 'cosine' or 'sqrt_dim', got {scale!r}")
+    centers = cell_centres(hc, wc, stride, feat_i.device, torch.float32)
+    if K == 0:
+        return centers[:0].clone()
+    r, c = idx_i // wc, idx_i % wc
+    d = torch.tensor([-1, 0, 1], device=idx_i.device)
+    rr = (r[:, None, None] + d[None, :, None]).expand(K, 3, 3).reshape(K, 9)
+    cc = (c[:, None, None] + d[None, None, :]).expand(K, 3, 3).reshape(K, 9)
+    valid = (rr >= 0) & (rr < hc) & (cc >= 0) & (cc < wc)
+    nb = (rr.clamp(0, hc - 1) * wc + cc.clamp(0, wc - 1))                              # [K, 9]
+    fi, fo = feat_i.float(), feat_o.float()
+    if scale == "cosine":
+        fi, fo = F.normalize(fi, dim=-1), F.normalize(fo, dim=-1)
+    else:
+        fi, fo = fi / C ** 0.25, fo / C ** 0.25
+    s = torch.einsum("knc,kc->kn", fi[nb], fo) / float(temperature)
+    w = torch.softmax(s.masked_fill(~valid, float("-inf")), dim=1)                     # the matched cell is valid
+    return torch.einsum("kn,knd->kd", w, centers[nb])

@@ -7,12 +7,12 @@
 * :mod:`.weights` -- the shipped weights path, random initialisation, :func:`load_model`.
 """
 from .estimator import REFINE_MODES, EstimatorConfig, PoseEstimator, PoseResult, zoom_crop
-from .pnp import PnPResult, solve_pnp
+from .pnp import ROBUST_PX, PnPResult, solve_pnp
 from .sift import SiftConfig, SiftEstimator
 from .template import Template, build_template
 from .views import ReferenceViews, View, select_views_fps
 from .weights import DEFAULT_WEIGHTS, load_model
 
 __all__ = ["Template", "build_template", "PoseEstimator", "PoseResult", "EstimatorConfig", "REFINE_MODES",
-           "zoom_crop", "solve_pnp", "PnPResult", "SiftEstimator", "SiftConfig", "ReferenceViews", "View",
+           "zoom_crop", "solve_pnp", "PnPResult", "ROBUST_PX", "SiftEstimator", "SiftConfig", "ReferenceViews", "View",
            "select_views_fps", "DEFAULT_WEIGHTS", "load_model"]

@@ -42,7 +42,7 @@ import torch
 
 from ..data.geometry import apply_affine, check_angles, check_K
 from ..data.three_view import crop_view, dzi_box, roll_crop
-from .pnp import MIN_MATCHES, solve_pnp
+from .pnp import MIN_MATCHES, ROBUST_PX, solve_pnp
 from .template import Template
 from .views import check_rgb
 
@@ -98,6 +98,11 @@ class EstimatorConfig:
         crop_size: side of the square query crop (multiple of 8; the weights record their training crop).
         crop_pad: the crop is the box's longer side x this (training's dynamic zoom-in used 1.5).
         reproj_px: PnP RANSAC inlier threshold, crop pixels (a coarse cell is 8 px).
+        subcell_temperature: > 0: each coarse keypoint moved to the softmax-weighted mean of the 3 x 3 query cells
+            around its cell, weighted by their coarse similarity to the matched point over this temperature
+            (:func:`~posematcher.model.coarse_expectation`; 0: the cell centre).
+        robust_px: the PnP pose's final Huber refinement over the matches within 2 x ``reproj_px``, its scale in
+            crop pixels (:func:`~posematcher.pose.solve_pnp`; 0: off).
         ransac_iters, ransac_confidence: RANSAC settings.
         refine: ``"3d"`` (PnP then 3D refinement, the paper's best), ``"2d"`` (PnP on the 2D fine matcher's
             keypoints; the model needs ``fine.enabled``), ``"none"`` (PnP on the coarse matches).
@@ -147,6 +152,8 @@ class EstimatorConfig:
     crop_size: int = 256
     crop_pad: float = 1.5
     reproj_px: float = 8.0
+    robust_px: float = ROBUST_PX
+    subcell_temperature: float = 0.0
     ransac_iters: int = 1000
     ransac_confidence: float = 0.999
     refine: str = "3d"
@@ -169,6 +176,11 @@ class EstimatorConfig:
             raise ValueError(f"crop_pad: expected > 0, got {self.crop_pad!r}")
         if not self.reproj_px > 0:
             raise ValueError(f"reproj_px: expected > 0 pixels, got {self.reproj_px!r}")
+        if isinstance(self.robust_px, bool) or not isinstance(self.robust_px, (int, float)) or not self.robust_px >= 0:
+            raise ValueError(f"robust_px: expected a number >= 0 of pixels (0: off), got {self.robust_px!r}")
+        if isinstance(self.subcell_temperature, bool) or not isinstance(self.subcell_temperature, (int, float)) \
+                or not self.subcell_temperature >= 0:
+            raise ValueError(f"subcell_temperature: expected a number >= 0 (0: off), got {self.subcell_temperature!r}")
         if isinstance(self.ransac_iters, bool) or not isinstance(self.ransac_iters, int) or self.ransac_iters < 1:
             raise ValueError(f"ransac_iters: expected an int >= 1, got {self.ransac_iters!r}")
         if not 0 < self.ransac_confidence < 1:
@@ -454,6 +466,14 @@ class PoseEstimator:
                 pred = self.model(data)
         use_fine = cfg.refine == "2d"
         kp_t = pred["match_kpts2d"] if use_fine else pred["match_kpts2d_c"]
+        if cfg.subcell_temperature and not use_fine and kp_t.shape[0]:
+            from ..model import coarse_expectation
+
+            hc, wc = pred["hw_c"]
+            cm = self.model.coarse_matcher
+            kp_t = coarse_expectation(pred["feat_c_i"][0], (hc, wc), crop.shape[0] // hc, pred["match_idx_i"],
+                                      pred["feat_c_o"][pred["match_batch"], pred["match_idx_kept"]],
+                                      cfg.subcell_temperature, cm.scale)
         if cfg.corr_window and kp_t.shape[0]:
             from ..model import correlation_refine
 
@@ -558,7 +578,8 @@ class PoseEstimator:
             tm.setdefault("refine", 0.0)
             return _failure(f"only {n} matches (PnP needs >= {MIN_MATCHES})", n, matches, tm)
         t0 = time.perf_counter()
-        p = solve_pnp(kp, pts, Kc, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed)
+        p = solve_pnp(kp, pts, Kc, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed,
+                      robust_px=cfg.robust_px)
         tm["pnp"] = (time.perf_counter() - t0) * 1e3
         matches["inliers"] = p.inliers
         if not p.ok:

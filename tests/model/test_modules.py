@@ -6,7 +6,7 @@ import torch
 from posematcher import ops
 from posematcher.grid import cell_centres
 from posematcher.model import (CoarseMatcher, FineMatcher, IOLayer, OnePoseLayer, PositionEncoding3D,
-                               PositionEncodingSine2D, ResNetFPN, correlation_refine)
+                               PositionEncodingSine2D, ResNetFPN, coarse_expectation, correlation_refine)
 from posematcher.model._utils import (run_fp32, sample_points, sample_windows,
                                       spatial_expectation)
 from tests.tolerance import assert_close_scaled
@@ -332,3 +332,58 @@ class TestCorrelationRefine:
                 "obj_feat": torch.zeros(2, 4), **kw}
         with pytest.raises(ValueError, match=match):
             correlation_refine(**args)
+
+
+class TestCoarseExpectation:
+    """posematcher.model.coarse_expectation: sub-cell keypoints from the 3 x 3 cells around each coarse match."""
+
+    @staticmethod
+    def _grid(hc=5, wc=6, C=16, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        return torch.nn.functional.normalize(torch.randn(hc * wc, C, generator=g), dim=-1)
+
+    def test_follows_the_similar_neighbour(self):
+        """A point whose feature is the right-hand neighbour's: at a low temperature the keypoint is that cell's
+        centre; halfway between two equal neighbours it is their midpoint; far from every neighbour it stays on the
+        matched cell's centre."""
+        f = self._grid()
+        centres = cell_centres(5, 6, 8)
+        i = torch.tensor([2 * 6 + 2])                         # cell (2, 2)
+        kp = coarse_expectation(f, (5, 6), 8, i, f[2 * 6 + 3][None], temperature=0.01)
+        assert torch.allclose(kp[0], centres[2 * 6 + 3], atol=1e-3)
+        mix = torch.nn.functional.normalize(f[2 * 6 + 1] + f[2 * 6 + 3], dim=-1)
+        f2 = f.clone()
+        f2[2 * 6 + 2] = 0.0                                   # the matched cell itself neutral
+        kp = coarse_expectation(f2, (5, 6), 8, i, mix[None], temperature=0.01)
+        assert torch.allclose(kp[0], centres[2 * 6 + 2], atol=0.5)   # (1) and (3) pull equally: the middle
+        kp = coarse_expectation(f, (5, 6), 8, i, f[i], temperature=0.01)
+        assert torch.allclose(kp[0], centres[i[0]], atol=1e-3)
+
+    def test_inside_the_window_and_the_grid(self):
+        """Keypoints stay within a cell of the matched centre and inside the grid (off-grid cells left out),
+        also at corner cells and a high temperature."""
+        f = self._grid(seed=1)
+        centres = cell_centres(5, 6, 8)
+        i = torch.arange(30)
+        kp = coarse_expectation(f, (5, 6), 8, i, torch.randn(30, 16), temperature=10.0)
+        assert ((kp - centres[i]).abs() <= 8 + 1e-5).all()
+        assert (kp >= centres.min(0).values - 1e-5).all() and (kp <= centres.max(0).values + 1e-5).all()
+        assert kp[0, 0] > centres[0, 0] and kp[0, 1] > centres[0, 1]   # the corner cell's mean is pulled inwards
+
+    def test_cardinality(self):
+        f = self._grid()
+        assert coarse_expectation(f, (5, 6), 8, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 16)).shape == (0, 2)
+        kp = coarse_expectation(f, (5, 6), 8, torch.tensor([0, 7, 29]), f[[0, 7, 29]], scale="sqrt_dim")
+        assert kp.shape == (3, 2) and kp.dtype == torch.float32
+
+    @pytest.mark.parametrize("bad, match", [({"feat_i": torch.zeros(29, 16)}, "feat_i"),
+                                            ({"idx_i": torch.tensor([30])}, "idx_i"),
+                                            ({"idx_i": torch.tensor([1.0])}, "idx_i"),
+                                            ({"feat_o": torch.zeros(1, 8)}, "feat_o"),
+                                            ({"temperature": 0.0}, "temperature"),
+                                            ({"scale": "dot"}, "scale")])
+    def test_exceptions(self, bad, match):
+        kw = {"feat_i": self._grid(), "hw_c": (5, 6), "stride": 8, "idx_i": torch.tensor([3]),
+              "feat_o": torch.zeros(1, 16), **bad}
+        with pytest.raises(ValueError, match=match):
+            coarse_expectation(**kw)

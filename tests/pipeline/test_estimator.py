@@ -435,6 +435,35 @@ class TestRetrieval:
         a, b = est._first_pass(img), nocache._first_pass(img)
         assert torch.equal(a["kept_idx"], b["kept_idx"]) and torch.allclose(a["obj_score"], b["obj_score"], atol=1e-5)
 
+    def test_subcell_keypoints(self, template, monkeypatch):
+        """subcell_temperature = T: PnP gets coarse_expectation's keypoints over the forward's last-layer features
+        (the same as calling it directly), within a cell of the cell centres."""
+        from posematcher.model import coarse_expectation
+
+        loose = tiny_pose_model(coarse={"threshold": 0.0})
+        img = (np.random.default_rng(3).random((64, 64, 3)) * 255).astype(np.uint8)
+        est = PoseEstimator(template, model=loose, crop_size=64, refine="none", subcell_temperature=0.1)
+        seen, got = {}, {}
+        real_fwd, real_pose = loose.forward, est._pose
+
+        def fwd(data):
+            seen["pred"] = real_fwd(data)
+            return seen["pred"]
+
+        def spy(kp, *a, **k):
+            got["kp"] = kp
+            return real_pose(kp, *a, **k)
+
+        monkeypatch.setattr(loose, "forward", fwd)
+        monkeypatch.setattr(est, "_pose", spy)
+        est.estimate(img, K)
+        p = seen["pred"]
+        want = coarse_expectation(p["feat_c_i"][0], p["hw_c"], 8, p["match_idx_i"],
+                                  p["feat_c_o"][p["match_batch"], p["match_idx_kept"]], 0.1)
+        c = p["match_kpts2d_c"].double().numpy()
+        assert len(c) > 0 and np.allclose(got["kp"], want.double().numpy(), atol=1e-6)
+        assert np.abs(got["kp"] - c).max() <= 8.0 + 1e-6 and np.abs(got["kp"] - c).max() > 0
+
     def test_correlation_refinement_moves_the_keypoints(self, template, monkeypatch):
         """corr_window = w: PnP gets the coarse keypoints moved by correlation_refine on the forward's fine map
         and the matched points' fine features (the same keypoints as calling it directly), inside the window."""
@@ -554,7 +583,8 @@ class TestInputs:
                                     {"first_pass_points": 2.5}, {"first_pass_points": True}, {"corr_window": 4},
                                     {"corr_window": 1}, {"corr_window": -3}, {"corr_window": 5.0},
                                     {"corr_window": 5, "refine": "2d"}, {"corr_temperature": 0.0},
-                                    {"corr_temperature": "0.1"}])
+                                    {"corr_temperature": "0.1"}, {"subcell_temperature": -0.1},
+                                    {"subcell_temperature": True}, {"robust_px": -1.0}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)

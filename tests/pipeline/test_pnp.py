@@ -82,3 +82,60 @@ class TestFailures:
         X, uv, _, _ = _scene()
         with pytest.raises(ValueError, match="reproj_px"):
             solve_pnp(uv, X, K, reproj_px=0)
+
+
+class TestRobustRefinement:
+    """``robust_px``: the chosen pose refined by a Huber least squares over the matches within 2x the threshold."""
+
+    def test_exact_correspondences_stay_exact(self):
+        X, uv, R, t = _scene(seed=3)
+        r = solve_pnp(uv, X, K, robust_px=4.0)
+        assert r.ok and r.inliers.all()
+        assert rotation_angle_deg(r.R, R) < 1e-5 and np.abs(r.t - t).max() < 1e-4
+
+    def test_cell_centre_keypoints_depth(self):
+        """Keypoints at 8-px cell centres (the network's coarse matches) and a quarter of matches 9-15 px off:
+        the Huber refinement cuts the median depth error of the 8-px LM by a fifth at least."""
+        K2 = np.array([[600.0, 0, 160], [0, 600, 160], [0, 0, 1]])
+        plain, robust = [], []
+        for s in range(40):
+            rng = np.random.default_rng(s)
+            X = rng.uniform(-60, 60, (60, 3))
+            t = np.array([0.0, 0.0, 700.0])
+            uv = (X + t) @ K2.T
+            uv = uv[:, :2] / uv[:, 2:]
+            q = (np.floor(uv / 8) + 0.5) * 8
+            bad = rng.uniform(size=60) < 0.25
+            d = rng.normal(size=(60, 2))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            q[bad] = uv[bad] + d[bad] * rng.uniform(9, 15, (int(bad.sum()), 1))
+            a, b = solve_pnp(q, X, K2), solve_pnp(q, X, K2, robust_px=4.0)
+            assert a.ok and b.ok
+            plain.append(abs(a.t[2] - 700.0))
+            robust.append(abs(b.t[2] - 700.0))
+        assert np.median(robust) < 0.8 * np.median(plain)
+
+    def test_off_is_the_plain_solver(self):
+        X, uv, _, _ = _scene(seed=4)
+        noisy = uv + np.random.default_rng(5).normal(0, 2.0, uv.shape)
+        a, b = solve_pnp(noisy, X, K), solve_pnp(noisy, X, K, robust_px=0.0)
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+
+    @pytest.mark.parametrize("kw", [{"robust_px": -1.0}, {"robust_px": float("nan")}, {"robust_span": 0.5}])
+    def test_bad_settings(self, kw):
+        X, uv, _, _ = _scene(seed=0)
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            solve_pnp(uv, X, K, **kw)
+
+    def test_estimator_setting(self):
+        from posematcher.eval import EvalConfig
+        from posematcher.pose import ROBUST_PX
+        from posematcher.pose.estimator import EstimatorConfig
+
+        assert EstimatorConfig().robust_px == ROBUST_PX > 0
+        for bad in (-1.0, True, "4"):
+            with pytest.raises(ValueError, match="robust_px"):
+                EstimatorConfig(robust_px=bad)
+        with pytest.raises(ValueError, match="robust_px"):
+            EvalConfig(robust_px=-2.0)
