@@ -388,6 +388,9 @@ def add_estimate(sub) -> None:
     p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
     p.add_argument("--robust-px", type=float, default=None,
                    help="the PnP pose's final Huber refinement, its scale in crop pixels (0: off; default 4)")
+    p.add_argument("--merge-deg", type=float, default=None,
+                   help="PnP on the pooled inliers of the two best candidates when their poses agree within this "
+                        "many degrees (0: off; default 20)")
     _estimator_flags(p)
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
@@ -411,7 +414,8 @@ def _run_estimate(args) -> int:
     est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels,
                         overrides=network_overrides(refine=args.refine) or None,
                         reproj_px=args.reproj_px,
-                        **({} if args.robust_px is None else {"robust_px": args.robust_px}), **_estimator_kw(args))
+                        **{k: v for k, v in (("robust_px", args.robust_px), ("merge_deg", args.merge_deg))
+                           if v is not None}, **_estimator_kw(args))
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
@@ -469,6 +473,9 @@ def add_evaluate(sub) -> None:
     p.add_argument("--robust-px", type=float, default=None,
                    help="posematcher: the PnP pose's final Huber refinement over the matches within 2x the "
                         "threshold, its scale in crop pixels (0: off; default 4)")
+    p.add_argument("--merge-deg", type=float, default=None,
+                   help="posematcher: PnP on the pooled inliers of the two best candidates when their poses agree "
+                        "within this many degrees (and 10 %% of the distance); 0: off (default 20)")
     p.add_argument("--subcell-temperature", type=float, default=None,
                    help="posematcher: sub-cell keypoints, the softmax over the 3x3 cells around each match at this "
                         "temperature (0: cell centres; default 0)")
@@ -499,7 +506,8 @@ def _run_evaluate(args) -> int:
                      corr_window=args.corr_window, corr_temperature=args.corr_temperature, refine=args.refine,
                      grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, robust_px=args.robust_px,
-                     subcell_temperature=args.subcell_temperature, seed=args.seed, viz_dir=args.viz,
+                     subcell_temperature=args.subcell_temperature, merge_deg=args.merge_deg, seed=args.seed,
+                     viz_dir=args.viz,
                      viz_max=args.viz_max,
                      templates_dir=args.templates)
     evaluate(args.bop, out, cfg, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))

@@ -40,6 +40,8 @@ from ..model.config import network_overrides as _network_overrides
 __all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
 
 METHODS = ("posematcher", "sift")
+# EstimatorConfig settings evaluate can override that the weights do not record (None: the estimator's default)
+_ESTIMATOR_ONLY = ("robust_px", "subcell_temperature", "merge_deg")
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class EvalConfig:
     reproj_px: float | None = None          # None = the method's default
     robust_px: float | None = None          # posematcher's final Huber PnP refinement, px (None = the estimator's)
     subcell_temperature: float | None = None  # posematcher's sub-cell keypoints (None = the estimator's; 0 = off)
+    merge_deg: float | None = None          # posematcher's candidate merge (None = the estimator's; 0 = off)
     seed: int = 0
     viz_dir: str | None = None
     viz_max: int = 5                        # per object
@@ -90,7 +93,7 @@ class EvalConfig:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
         from ..pose.estimator import WEIGHTS_SETTINGS, EstimatorConfig
 
-        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, "robust_px", "subcell_temperature")
+        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, *_ESTIMATOR_ONLY)
                  if getattr(self, k) is not None}
         EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
@@ -391,7 +394,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                         "precision": cfg.precision}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
-                for k in ("robust_px", "subcell_temperature"):
+                for k in _ESTIMATOR_ONLY:
                     if getattr(cfg, k) is not None:
                         ecfg[k] = getattr(cfg, k)
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

@@ -101,6 +101,10 @@ class EstimatorConfig:
         subcell_temperature: > 0: each coarse keypoint moved to the softmax-weighted mean of the 3 x 3 query cells
             around its cell, weighted by their coarse similarity to the matched point over this temperature
             (:func:`~posematcher.model.coarse_expectation`; 0: the cell centre).
+        merge_deg, merge_trans: when the two best (rotation, roll) candidates' PnP poses agree (rotations within
+            ``merge_deg`` degrees, translations within ``merge_trans`` of the distance), one PnP on the union of
+            their inliers gives the pose (more matches, a steadier depth; not with ``refine="3d"``; ``merge_deg``
+            0: off).
         robust_px: the PnP pose's final Huber refinement over the matches within 2 x ``reproj_px``, its scale in
             crop pixels (:func:`~posematcher.pose.solve_pnp`; 0: off).
         ransac_iters, ransac_confidence: RANSAC settings.
@@ -154,6 +158,8 @@ class EstimatorConfig:
     reproj_px: float = 8.0
     robust_px: float = ROBUST_PX
     subcell_temperature: float = 0.0
+    merge_deg: float = 20.0
+    merge_trans: float = 0.1
     ransac_iters: int = 1000
     ransac_confidence: float = 0.999
     refine: str = "3d"
@@ -181,6 +187,10 @@ class EstimatorConfig:
         if isinstance(self.subcell_temperature, bool) or not isinstance(self.subcell_temperature, (int, float)) \
                 or not self.subcell_temperature >= 0:
             raise ValueError(f"subcell_temperature: expected a number >= 0 (0: off), got {self.subcell_temperature!r}")
+        for name in ("merge_deg", "merge_trans"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ValueError(f"{name}: expected a number >= 0, got {v!r}")
         if isinstance(self.ransac_iters, bool) or not isinstance(self.ransac_iters, int) or self.ransac_iters < 1:
             raise ValueError(f"ransac_iters: expected an int >= 1, got {self.ransac_iters!r}")
         if not 0 < self.ransac_confidence < 1:
@@ -391,7 +401,7 @@ class PoseEstimator:
             keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
             jobs = [(cands[i][1], cands[i][2]) for i in keep]
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
-        best = None
+        results = []
         for j, roll in jobs:
             deg, c, Kh, Ah, Rz = hyps[j]
             res = self._estimate_crop(c, Kh, Ah, first[j], roll)
@@ -399,13 +409,39 @@ class PoseEstimator:
                 res = _roll_back(res, Rz, deg)
             for key, v in res.timings.items():
                 tm[key] = tm.get(key, 0.0) + v
-            if best is None or _rank(res) > _rank(best):
-                best = res
+            results.append(res)
+        order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)   # stable: first wins
+        best = results[order[0]]
+        if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
+            t0 = time.perf_counter()
+            best = self._merge(best, results[order[1]], K, float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
+            tm["pnp"] = tm.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
         best.timings.clear()
         best.timings.update(tm)
         best.timings["hypotheses"] = float(len(cfg.rotations))
         best.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return best
+
+    def _merge(self, best: PoseResult, other: PoseResult, K: np.ndarray, scale: float) -> PoseResult:
+        """``best`` or, when ``other``'s pose agrees with it (``merge_deg``, ``merge_trans``), the PnP pose of the
+        union of their inliers, in image pixels (thresholds: the crop's over ``scale``, crop pixels per image pixel)."""
+        cfg = self.config
+        from ..data.geometry import rotation_angle_deg
+
+        if not (best.ok and other.ok) or rotation_angle_deg(best.R, other.R) >= cfg.merge_deg or \
+                np.linalg.norm(other.t - best.t) >= cfg.merge_trans * np.linalg.norm(best.t):
+            return best
+        mb, mo = best.matches, other.matches
+        ib, io = np.asarray(mb["inliers"], bool), np.asarray(mo["inliers"], bool)
+        cat = {k: np.concatenate([np.asarray(mb[k])[ib], np.asarray(mo[k])[io]])
+               for k in ("kpts2d", "pts3d", "conf", "template_idx")}
+        p = solve_pnp(cat["kpts2d"], cat["pts3d"], K, cfg.reproj_px / scale, cfg.ransac_iters, cfg.ransac_confidence,
+                      seed=cfg.seed, robust_px=cfg.robust_px / scale)
+        if not p.ok or int(p.inliers.sum()) < int(ib.sum()):
+            return best
+        n = len(cat["kpts2d"])
+        return dataclasses.replace(best, R=p.R, t=p.t, score=float(p.inliers.sum()) / n, n_matches=n,
+                                   matches={**cat, "inliers": p.inliers}, R_init=p.R, t_init=p.t)
 
     def _first_pass(self, crop: np.ndarray) -> dict:
         """The network on ``crop`` against the template's first-pass points (the whole template, or the

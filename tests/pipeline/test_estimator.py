@@ -584,7 +584,8 @@ class TestInputs:
                                     {"corr_window": 1}, {"corr_window": -3}, {"corr_window": 5.0},
                                     {"corr_window": 5, "refine": "2d"}, {"corr_temperature": 0.0},
                                     {"corr_temperature": "0.1"}, {"subcell_temperature": -0.1},
-                                    {"subcell_temperature": True}, {"robust_px": -1.0}])
+                                    {"subcell_temperature": True}, {"robust_px": -1.0}, {"merge_deg": -1.0},
+                                    {"merge_trans": True}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
@@ -681,3 +682,56 @@ class TestWeights:
         with pytest.raises(TypeError, match="template"):
             PoseEstimator(42, model=model)
         assert isinstance(Template.load(p), Template)
+
+
+def rotation_matrix_z(deg: float) -> np.ndarray:
+    c, s_ = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class TestCandidateMerge:
+    """merge_deg / merge_trans: the two best candidates' inliers pooled into one PnP when their poses agree."""
+
+    @staticmethod
+    def _result(R, t, n, seed, noise=1.5):
+        rng = np.random.default_rng(seed)
+        X = rng.uniform(-40, 40, (n, 3))
+        uv = (X @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:] + rng.normal(0, noise, (n, 2))
+        m = {"kpts2d": uv, "pts3d": X, "conf": np.ones(n), "inliers": np.ones(n, bool),
+             "template_idx": np.arange(n) + 1000 * seed}
+        return PoseResult(R, t, 1.0, n, m, {}, None, R, t)
+
+    def test_agreeing_candidates_are_pooled(self, template, model):
+        est = PoseEstimator(template, model=model, refine="none")
+        R, t = np.eye(3), np.array([5.0, -3.0, 600.0])
+        a = self._result(R, t + [0, 0, 12.0], 20, 1)          # the best one (more inliers), its depth off
+        b = self._result(R, t + [0, 0, 9.0], 15, 2)
+        m = est._merge(a, b, K, 1.0)
+        assert m.ok and m.n_matches == 35 and len(m.matches["kpts2d"]) == 35 and m.matches["inliers"].sum() >= 20
+        assert set(m.matches["template_idx"]) == set(a.matches["template_idx"]) | set(b.matches["template_idx"])
+        assert m.R_init is m.R and m.t_init is m.t
+
+    def test_disagreeing_candidates_keep_the_best(self, template, model):
+        est = PoseEstimator(template, model=model, refine="none")
+        R, t = np.eye(3), np.array([5.0, -3.0, 600.0])
+        a = self._result(R, t, 20, 1)
+        far = self._result(rotation_matrix_z(30.0) @ R, t, 15, 2)
+        assert est._merge(a, far, K, 1.0) is a
+        deep = self._result(R, t * 1.3, 15, 3)
+        assert est._merge(a, deep, K, 1.0) is a
+        none = PoseResult(None, None, 0.0, 0, {}, {}, "no match")
+        assert est._merge(a, none, K, 1.0) is a
+
+    def test_off(self, template, model, monkeypatch):
+        """merge_deg = 0: estimate returns the best candidate itself (no merge is tried)."""
+        est = PoseEstimator(template, model=model, refine="none", merge_deg=0.0, rotations=(0.0, 90.0))
+        monkeypatch.setattr(est, "_merge", lambda *a, **k: pytest.fail("merge with merge_deg=0"))
+        img = (np.random.default_rng(4).random((96, 96, 3)) * 255).astype(np.uint8)
+        est.estimate(img, K)
+        on = PoseEstimator(template, model=model, refine="none", rotations=(0.0, 90.0))   # the default: on
+        calls = []
+        real = on._merge
+        monkeypatch.setattr(on, "_merge", lambda *a, **k: calls.append(a) or real(*a, **k))
+        on.estimate(img, K)
+        assert len(calls) == 1
