@@ -22,8 +22,8 @@ import numpy as np
 
 def _est(eval_dir: Path) -> dict:
     files = sorted(eval_dir.glob("*-test.csv"))
-    if not files:
-        raise SystemExit(f"{eval_dir}: no BOP results CSV (*-test.csv)")
+    if len(files) != 1:
+        raise SystemExit(f"{eval_dir}: expected one BOP results CSV (*-test.csv), found {[f.name for f in files]}")
     out = {}
     for r in csv.DictReader(files[0].open()):
         out[(int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]))] = (

@@ -14,6 +14,8 @@ Example:
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,7 +52,9 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
         seed: OpenCV's RNG seed (reproducible RANSAC).  min_inliers: fewer is a failure.
         robust_px: > 0: the chosen pose is refined once more by a Huber-loss least squares of the reprojection
             errors (scale ``robust_px`` pixels) over the matches within ``robust_span * reproj_px`` of it, so
-            that matches just past the inlier threshold still count, down-weighted (0: off).
+            that matches just past the inlier threshold still count, down-weighted (0: off).  The refined pose
+            is kept when it is finite, in front of the camera and has ``min_inliers`` inliers, even if fewer than
+            the unrefined one (the choice validated in docs/training.md, "Session 7").
 
     Returns:
         :class:`PnPResult`; failures (fewer than 4 finite matches, RANSAC finding no consensus, a pose behind
@@ -75,10 +79,12 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
         raise ValueError(f"K: expected shape [3, 3], got {list(K.shape)}")
     if not reproj_px > 0:
         raise ValueError(f"reproj_px: expected > 0, got {reproj_px!r}")
-    if not robust_px >= 0:
-        raise ValueError(f"robust_px: expected >= 0 pixels (0: off), got {robust_px!r}")
-    if not robust_span >= 1:
-        raise ValueError(f"robust_span: expected >= 1 (times reproj_px), got {robust_span!r}")
+    for name, v, lo in (("robust_px", robust_px, 0.0), ("robust_span", robust_span, 1.0)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise TypeError(f"{name}: expected a number, got {type(v).__name__}")
+        if not (math.isfinite(v) and v >= lo):
+            raise ValueError(f"{name}: expected a finite number >= {lo:g} "
+                             f"({'pixels, 0: off' if name == 'robust_px' else 'times reproj_px'}), got {v!r}")
     N = len(uv)
     inliers = np.zeros(N, bool)
     finite = np.isfinite(uv).all(1) & np.isfinite(X).all(1)

@@ -32,6 +32,8 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -182,15 +184,10 @@ class EstimatorConfig:
             raise ValueError(f"crop_pad: expected > 0, got {self.crop_pad!r}")
         if not self.reproj_px > 0:
             raise ValueError(f"reproj_px: expected > 0 pixels, got {self.reproj_px!r}")
-        if isinstance(self.robust_px, bool) or not isinstance(self.robust_px, (int, float)) or not self.robust_px >= 0:
-            raise ValueError(f"robust_px: expected a number >= 0 of pixels (0: off), got {self.robust_px!r}")
-        if isinstance(self.subcell_temperature, bool) or not isinstance(self.subcell_temperature, (int, float)) \
-                or not self.subcell_temperature >= 0:
-            raise ValueError(f"subcell_temperature: expected a number >= 0 (0: off), got {self.subcell_temperature!r}")
-        for name in ("merge_deg", "merge_trans"):
+        for name in ("robust_px", "subcell_temperature", "merge_deg", "merge_trans"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                raise ValueError(f"{name}: expected a number >= 0, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0 (0: off), got {v!r}")
         if isinstance(self.ransac_iters, bool) or not isinstance(self.ransac_iters, int) or self.ransac_iters < 1:
             raise ValueError(f"ransac_iters: expected an int >= 1, got {self.ransac_iters!r}")
         if not 0 < self.ransac_confidence < 1:
@@ -424,7 +421,10 @@ class PoseEstimator:
 
     def _merge(self, best: PoseResult, other: PoseResult, K: np.ndarray, scale: float) -> PoseResult:
         """``best`` or, when ``other``'s pose agrees with it (``merge_deg``, ``merge_trans``), the PnP pose of the
-        union of their inliers, in image pixels (thresholds: the crop's over ``scale``, crop pixels per image pixel)."""
+        union of their inliers, in image pixels (thresholds: the crop's over ``scale``, crop pixels per image pixel),
+        if it has at least as many inliers (of the pooled set) as ``best`` had.  The merged result's ``matches`` are
+        the pooled inliers (with the new PnP's inlier mask), ``n_matches`` both candidates' matches and ``score``
+        the inliers over them.  A point seen by both candidates (two rolls of one crop) counts twice."""
         cfg = self.config
         from ..data.geometry import rotation_angle_deg
 
@@ -439,8 +439,8 @@ class PoseEstimator:
                       seed=cfg.seed, robust_px=cfg.robust_px / scale)
         if not p.ok or int(p.inliers.sum()) < int(ib.sum()):
             return best
-        n = len(cat["kpts2d"])
-        return dataclasses.replace(best, R=p.R, t=p.t, score=float(p.inliers.sum()) / n, n_matches=n,
+        n = best.n_matches + other.n_matches        # the network's matches of both candidates
+        return dataclasses.replace(best, R=p.R, t=p.t, score=float(p.inliers.sum()) / max(n, 1), n_matches=n,
                                    matches={**cat, "inliers": p.inliers}, R_init=p.R, t_init=p.t)
 
     def _first_pass(self, crop: np.ndarray) -> dict:

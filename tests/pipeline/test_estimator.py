@@ -585,7 +585,7 @@ class TestInputs:
                                     {"corr_window": 5, "refine": "2d"}, {"corr_temperature": 0.0},
                                     {"corr_temperature": "0.1"}, {"subcell_temperature": -0.1},
                                     {"subcell_temperature": True}, {"robust_px": -1.0}, {"merge_deg": -1.0},
-                                    {"merge_trans": True}])
+                                    {"merge_trans": True}, {"merge_deg": float("inf")}, {"robust_px": "4"}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
@@ -693,24 +693,47 @@ class TestCandidateMerge:
     """merge_deg / merge_trans: the two best candidates' inliers pooled into one PnP when their poses agree."""
 
     @staticmethod
-    def _result(R, t, n, seed, noise=1.5):
+    def _result(R, t, n, seed, noise=0.3, t_pose=None):
+        """A candidate with n matches drawn at pose (R, t) (noise px) whose own PnP pose has ``t_pose`` (or t)."""
         rng = np.random.default_rng(seed)
-        X = rng.uniform(-40, 40, (n, 3))
+        X = rng.uniform(-80, 80, (n, 3))
         uv = (X @ R.T + t) @ K.T
         uv = uv[:, :2] / uv[:, 2:] + rng.normal(0, noise, (n, 2))
         m = {"kpts2d": uv, "pts3d": X, "conf": np.ones(n), "inliers": np.ones(n, bool),
              "template_idx": np.arange(n) + 1000 * seed}
-        return PoseResult(R, t, 1.0, n, m, {}, None, R, t)
+        tp = t if t_pose is None else np.asarray(t_pose, float)
+        return PoseResult(R, tp, 1.0, n, m, {}, None, R, tp)
 
     def test_agreeing_candidates_are_pooled(self, template, model):
         est = PoseEstimator(template, model=model, refine="none")
         R, t = np.eye(3), np.array([5.0, -3.0, 600.0])
-        a = self._result(R, t + [0, 0, 12.0], 20, 1)          # the best one (more inliers), its depth off
-        b = self._result(R, t + [0, 0, 9.0], 15, 2)
+        a = self._result(R, t, 20, 1, t_pose=t + [0, 0, 12.0])   # the best one (more inliers), its depth off
+        b = self._result(R, t, 15, 2, t_pose=t + [0, 0, 9.0])
         m = est._merge(a, b, K, 1.0)
-        assert m.ok and m.n_matches == 35 and len(m.matches["kpts2d"]) == 35 and m.matches["inliers"].sum() >= 20
+        assert m.ok and m.n_matches == 35 and len(m.matches["kpts2d"]) == 35
         assert set(m.matches["template_idx"]) == set(a.matches["template_idx"]) | set(b.matches["template_idx"])
         assert m.R_init is m.R and m.t_init is m.t
+        # the pooled PnP recovers the pose the matches were drawn from, not best's 12-mm-deep one
+        assert np.linalg.norm(m.t - t) < 0.5 * np.linalg.norm(a.t - t)
+        assert 0 < m.score <= 1 and m.score == m.matches["inliers"].sum() / 35
+
+    def test_thresholds_in_image_pixels(self, template, model, monkeypatch):
+        """The pooled matches are in image pixels: the crop thresholds are divided by the crop's scale."""
+        import posematcher.pose.estimator as E
+
+        est = PoseEstimator(template, model=model, refine="none", reproj_px=8.0, robust_px=4.0)
+        R, t = np.eye(3), np.array([5.0, -3.0, 600.0])
+        seen = {}
+        real = E.solve_pnp
+
+        def spy(kp, X, K_, reproj, *a, **k):
+            seen.update(reproj=reproj, robust=k["robust_px"], K=K_)
+            return real(kp, X, K_, reproj, *a, **k)
+
+        monkeypatch.setattr(E, "solve_pnp", spy)
+        est._merge(self._result(R, t, 20, 1), self._result(R, t, 15, 2), K, 2.5)
+        assert seen["reproj"] == pytest.approx(8.0 / 2.5) and seen["robust"] == pytest.approx(4.0 / 2.5)
+        assert seen["K"] is K
 
     def test_disagreeing_candidates_keep_the_best(self, template, model):
         est = PoseEstimator(template, model=model, refine="none")

@@ -122,11 +122,14 @@ class TestRobustRefinement:
         np.testing.assert_array_equal(a.R, b.R)
         np.testing.assert_array_equal(a.t, b.t)
 
-    @pytest.mark.parametrize("kw", [{"robust_px": -1.0}, {"robust_px": float("nan")}, {"robust_span": 0.5}])
+    @pytest.mark.parametrize("kw", [{"robust_px": -1.0}, {"robust_px": float("nan")}, {"robust_px": float("inf")},
+                                    {"robust_span": 0.5}])
     def test_bad_settings(self, kw):
         X, uv, _, _ = _scene(seed=0)
         with pytest.raises(ValueError, match=next(iter(kw))):
             solve_pnp(uv, X, K, **kw)
+        with pytest.raises(TypeError, match=next(iter(kw))):
+            solve_pnp(uv, X, K, **{next(iter(kw)): "4"})
 
     def test_estimator_setting(self):
         from posematcher.eval import EvalConfig
