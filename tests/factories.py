@@ -190,3 +190,17 @@ def textured_benchmark(out, n_refs: int = 30, n_queries: int = 6, size=(320, 240
     objs = [textured_box(), textured_box((90.0, 70.0, 60.0), seed=3, name="procedural/box2")]
     return make_benchmark(objs, out, n_refs=n_refs, n_queries=n_queries, size=size,
                                     query_span_px=(150.0, 200.0), seed=seed)
+
+
+# ---- scripts (tests of scripts/*.py) ------------------------------------------------------------------------------
+
+def load_script(name: str):
+    """The module ``scripts/<name>.py`` (scripts are not a package), loaded fresh."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,18 +1,14 @@
 """The published results tables (README.md, docs/training.md) are generated from committed result files."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.factories import load_script
+
 
 
 def _tables():
-    spec = importlib.util.spec_from_file_location("results_tables", ROOT / "scripts" / "results_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("results_tables")
 
 
 def test_tables_match_their_result_files():

@@ -2,20 +2,16 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.factories import load_script
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("failure_modes", ROOT / "scripts" / "failure_modes.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("failure_modes")
 
 
 def _rot(axis, deg):
