@@ -3,7 +3,7 @@
 read from a BOP cache, DataLoader, forward, losses, backward, clipping, AdamW), and the bf16 accuracy check.
 (``bench/model_train_throughput.py`` times the model step alone on synthetic batches.)
 
-    python bench/train_throughput.py --data BOP_DIR [--preset cpu_small] [--batch-size 4] [--crop 192]
+    python bench/train_throughput.py --data BOP_DIR [--preset cpu_small] [--model cpu_xfeat] [--batch-size 4] [--crop 192]
         [--steps 6] [--rounds 2] [--variants fp32,bf16,fp32-cl,bf16-cl,fp32-w1,bf16-w1,fp32-torch]
         [--threads 2] [--accuracy 4] [--json FILE]
 
@@ -114,6 +114,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--preset", default="cpu_small")
+    ap.add_argument("--model", default=None, help="model preset instead of the training preset's (e.g. cpu_xfeat)")
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--crop", type=int, default=None)
     ap.add_argument("--points", type=int, default=None, help="points per template")
@@ -136,6 +137,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     base = TrainConfig.preset(args.preset).replace(data=args.data, batch_size=args.batch_size, val_fraction=0.0,
                                                    val_every=0, threads=args.threads)
+    if args.model:
+        base = base.replace(model=args.model)
     if args.crop:
         base = base.replace(crop=args.crop)
     if args.points:
@@ -154,7 +157,7 @@ def main(argv=None) -> int:
             cpu[n] += per_cpu
             print(f"round {r} {n}: {statistics.median(samples[n]):.3f} samples/s, "
                   f"{statistics.median(cpu[n]) if cpu[n] else float('nan'):.3f} samples/CPU-s so far", file=sys.stderr)
-    res = {"preset": args.preset, "batch_size": base.batch_size, "crop": base.crop,
+    res = {"preset": args.preset, "model": base.model, "batch_size": base.batch_size, "crop": base.crop,
            "points_per_template": base.points_per_template, "threads": torch.get_num_threads(), "core": HAS_CORE,
            "seconds": round(time.perf_counter() - t0, 1),
            "samples_per_s": {n: round(statistics.median(s), 3) for n, s in samples.items() if s},

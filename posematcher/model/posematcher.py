@@ -13,6 +13,7 @@ from ..ops._validate import check_tensor
 from ..grid import cell_centres
 from ._utils import backend_of, run_fp32, sample_points
 from .backbone import ResNetFPN
+from .xfeat_backbone import XFeatBackbone
 from .coarse_matcher import CoarseMatcher
 from .config import PoseMatcherConfig
 from .fine_matcher import FineMatcher
@@ -130,7 +131,10 @@ class PoseMatcher(nn.Module):
         backend = backend_of(use_kernels)
         b, tr = cfg.backbone, cfg.transformer
         cc, cf = b.coarse_dim, b.fine_dim
-        self.backbone = ResNetFPN(b.initial_dim, b.block_dims, b.grayscale)
+        if b.kind == "xfeat":
+            self.backbone: nn.Module = XFeatBackbone(cc, cf, frozen=b.frozen)
+        else:
+            self.backbone = ResNetFPN(b.initial_dim, b.block_dims, b.grayscale)
         self.pe2d = PositionEncodingSine2D(cc)
         self.pe3d = PositionEncoding3D(cc, tr.pe3d_hidden)
         layer_cls = IOLayer if tr.layer_type == "io" else OnePoseLayer

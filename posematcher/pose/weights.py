@@ -215,7 +215,7 @@ def load_model(weights: str | Path | None = None, preset: str = "cpu_small", use
                          f"or sizes need weights trained that way)")
     from safetensors.torch import load_file
 
-    model = build_model(cfg, use_kernels=use_kernels)
+    model = build_model(cfg, use_kernels=use_kernels, pretrained=False)  # the file has every weight
     try:
         model.load_state_dict(load_file(str(path)), strict=True)
     except RuntimeError as exc:

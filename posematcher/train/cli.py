@@ -5,6 +5,7 @@ Examples::
     python -m posematcher train --preset cpu_small --data data/train_bop --out runs/small
     python -m posematcher train --out runs/small --data data/train_bop --resume       # continue it
     torchrun --nproc-per-node 2 -m posematcher train --preset cpu_small --data ... --out ...
+    python -m posematcher train --preset cpu_small --set model=cpu_xfeat --data ... --out ...  # XFeat backbone
 
 The run's configuration is ``--preset``'s :class:`TrainConfig`, then ``--config FILE`` (JSON, may be partial),
 then the explicit flags and ``--set FIELD=VALUE``.  With ``--resume`` the base is the run's own

@@ -21,10 +21,10 @@ class TestPresets:
         assert c.refiner.enabled and c.refiner.num_matches == 512 and c.refiner.zoom_bins == 100
         assert c.refiner.window == 5 and c.fine.window == 5
 
-    @pytest.mark.parametrize("preset", ["paper", "cpu_small"])
+    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat"])
     def test_documented_param_count(self, preset):
         # the config docstring states each preset's parameter count; keep it true
-        n = n_params(build_model(preset))
+        n = n_params(build_model(preset, pretrained=False))
         assert f"{n:,}" in config_mod.__doc__, f"{preset}: {n:,} parameters, not what config.py documents"
 
     def test_cpu_small_size(self):
@@ -36,7 +36,7 @@ class TestPresets:
 
 
 class TestJson:
-    @pytest.mark.parametrize("preset", ["paper", "cpu_small"])
+    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat"])
     def test_round_trip(self, preset, tmp_path):
         c = PoseMatcherConfig.preset(preset)
         assert PoseMatcherConfig.from_json(c.to_json()) == c
