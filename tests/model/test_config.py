@@ -21,7 +21,7 @@ class TestPresets:
         assert c.refiner.enabled and c.refiner.num_matches == 512 and c.refiner.zoom_bins == 100
         assert c.refiner.window == 5 and c.fine.window == 5
 
-    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat"])
+    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat", "cpu_xfeat_ft"])
     def test_documented_param_count(self, preset):
         # the config docstring states each preset's parameter count; keep it true
         n = n_params(build_model(preset, pretrained=False))
