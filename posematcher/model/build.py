@@ -14,7 +14,7 @@ def build_model(preset: str | PoseMatcherConfig = "cpu_small", use_kernels: bool
     """Builds a :class:`PoseMatcher`.
 
     Args:
-        preset: ``"paper"``, ``"cpu_small"`` or ``"cpu_xfeat"`` (:mod:`posematcher.model.config`), or a
+        preset: ``"paper"``, ``"cpu_small"``, ``"cpu_xfeat"`` or ``"cpu_xfeat_ft"`` (:mod:`posematcher.model.config`), or a
             :class:`PoseMatcherConfig`.
         use_kernels: True runs the ops with ``backend="auto"`` (the C++ kernels where built, torch otherwise);
             False with ``backend="torch"``.  Both give the same outputs and gradients (to 1e-4).

@@ -94,6 +94,9 @@ class BackboneConfig:
         for name in ("grayscale", "frozen", "pretrained"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"backbone.{name}: expected a bool, got {getattr(self, name)!r}")
+        if self.kind == "xfeat" and self.grayscale:
+            raise ValueError("backbone.grayscale: the xfeat trunk is grayscale by design (it takes 1- or 3-channel "
+                             "input); leave grayscale False for kind 'xfeat'")
         if self.kind != "xfeat" and (self.frozen or self.pretrained):
             raise ValueError(f"backbone.frozen / pretrained: only for kind 'xfeat' (a pretrained trunk), got kind "
                              f"{self.kind!r}")
@@ -228,7 +231,7 @@ class RefinerConfig:
 
 @dataclass(frozen=True)
 class PoseMatcherConfig:
-    """The whole network.  ``PoseMatcherConfig.preset("paper" | "cpu_small" | "cpu_xfeat")`` gives the presets."""
+    """The whole network.  ``PoseMatcherConfig.preset(name)`` gives the presets (:data:`PRESETS`)."""
     name: str = "paper"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
@@ -246,6 +249,13 @@ class PoseMatcherConfig:
             raise ValueError(f"fine.nhead: fine_dim {cf} is not divisible by nhead {self.fine.nhead}")
         if self.refiner.enabled and cf % self.refiner.nhead:
             raise ValueError(f"refiner.nhead: fine_dim {cf} is not divisible by nhead {self.refiner.nhead}")
+
+    def weights_layout(self) -> "PoseMatcherConfig":
+        """This config without its name and the fields that only say how a backbone trains (``backbone.frozen``,
+        ``backbone.pretrained``): two configs with equal layouts load each other's weights (e.g. a frozen
+        ``cpu_xfeat`` file as the start of a ``cpu_xfeat_ft`` run)."""
+        return dataclasses.replace(self, name="-", backbone=dataclasses.replace(self.backbone, frozen=False,
+                                                                                pretrained=False))
 
     # ---- presets -------------------------------------------------------------------------------------------
     @staticmethod

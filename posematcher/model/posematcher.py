@@ -51,7 +51,7 @@ def _expect(key: str, x: torch.Tensor, want: tuple, shape: str) -> None:
 class PoseMatcher(nn.Module):
     """The PoseMatcher network (build it with :func:`posematcher.model.build_model`).
 
-    Pipeline: :class:`ResNetFPN` on the query crop (and on the template crops, whose coarse and fine features
+    Pipeline: the backbone (:class:`ResNetFPN`, or :class:`XFeatBackbone` for ``backbone.kind="xfeat"``) on the query crop (and on the template crops, whose coarse and fine features
     are bilinearly sampled at the template keypoints) -> 2D sine encoding of the image tokens, 3D MLP encoding
     of the object points -> ``n_layers`` :class:`IOLayer` (or :class:`OnePoseLayer`), pruning the object points
     after each but the last (score = confidence summed over the image, :func:`posematcher.ops.topk_prune`)
@@ -189,7 +189,8 @@ class PoseMatcher(nn.Module):
         save_file(sd, str(path), metadata=meta)
 
     def load_weights(self, path: str | Path) -> None:
-        """Loads a safetensors state dict (strict); a config in its metadata must equal this model's."""
+        """Loads a safetensors state dict (strict); a config in its metadata must equal this model's (up to
+        :meth:`PoseMatcherConfig.weights_layout`: whether the backbone is frozen or pretrained may differ)."""
         from safetensors import safe_open
         from safetensors.torch import load_file
 
@@ -200,7 +201,7 @@ class PoseMatcher(nn.Module):
             meta = fh.metadata() or {}
         if "config" in meta:
             saved = PoseMatcherConfig.from_json(meta["config"])
-            if saved != self.config:
+            if saved.weights_layout() != self.config.weights_layout():
                 raise ValueError(f"weights: {str(p)!r} was saved for config {saved.name!r} {saved.to_dict()}, "
                                  f"which differs from this model's {self.config.name!r} {self.config.to_dict()}")
         missing, unexpected = self.load_state_dict(load_file(str(p)), strict=False)
@@ -237,7 +238,8 @@ class PoseMatcher(nn.Module):
     # ---- input checks --------------------------------------------------------------------------------------
     def _check_image(self, key: str, x: torch.Tensor, shape: str) -> None:
         c = x.shape[-3]
-        ok = (1, 3) if self.config.backbone.grayscale else (3,)
+        b = self.config.backbone
+        ok = (1, 3) if b.grayscale or b.kind == "xfeat" else (3,)
         if c not in ok:
             kind = "RGB or gray" if len(ok) > 1 else "RGB"
             raise ValueError(f"{key}: expected {' or '.join(map(str, ok))} channels ({kind}) in shape {shape}, got "

@@ -115,8 +115,11 @@ class XFeatBackbone(nn.Module):
         missing = sorted(own - set(trunk))
         if missing:
             raise ValueError(f"path: {p} is not an XFeat state dict (missing {missing[:3]}...)")
-        result = self.load_state_dict(trunk, strict=False)
-        assert not result.unexpected_keys, result.unexpected_keys
+        own_sd = self.state_dict()
+        bad = [k for k in trunk if k not in own_sd or own_sd[k].shape != trunk[k].shape]
+        if bad:
+            raise ValueError(f"path: {p} is not an XFeat state dict (unexpected or mis-shaped {bad[:3]}...)")
+        self.load_state_dict(trunk, strict=False)
 
     def _trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.norm(x.mean(dim=1, keepdim=True))

@@ -17,6 +17,7 @@ from .config import TrainConfig
 from .losses import LossConfig, PoseMatcherLoss
 from .distributed import init_distributed, shutdown_distributed
 from .sampler import QueriesPerObject
+from .checkpoint import latest_checkpoint
 from .trainer import Trainer
 
 __all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "build_loss", "train_from_config"]
@@ -112,7 +113,9 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
             torch.set_num_threads(cfg.threads)
         train_set, val_set, points = build_datasets(cfg)
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
-        model = build_model(cfg.model, use_kernels=cfg.use_kernels)
+        # a pretrained backbone reads its file only when nothing else will overwrite it (init weights, a checkpoint)
+        restored = bool(cfg.init_weights) or (resume and latest_checkpoint(Path(cfg.out) / "checkpoints") is not None)
+        model = build_model(cfg.model, use_kernels=cfg.use_kernels, pretrained=False if restored else None)
         if cfg.init_weights:
             model.load_weights(cfg.init_weights)
 

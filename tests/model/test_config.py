@@ -36,7 +36,7 @@ class TestPresets:
 
 
 class TestJson:
-    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat"])
+    @pytest.mark.parametrize("preset", ["paper", "cpu_small", "cpu_xfeat", "cpu_xfeat_ft"])
     def test_round_trip(self, preset, tmp_path):
         c = PoseMatcherConfig.preset(preset)
         assert PoseMatcherConfig.from_json(c.to_json()) == c

@@ -104,6 +104,13 @@ class TestXFeatBackbone:
         with pytest.raises(ValueError, match="expected a state dict"):
             XFeatBackbone(96, 32).load_pretrained(q)
 
+    def test_load_pretrained_mis_shaped(self, tmp_path):
+        p, sd = _xfeat_file(tmp_path)
+        sd["block3.0.layer.0.weight"] = torch.zeros(64, 24, 1, 1)
+        torch.save(sd, p)
+        with pytest.raises(ValueError, match="mis-shaped"):
+            XFeatBackbone(96, 32).load_pretrained(p)
+
     def test_missing_package_is_a_clear_error(self, monkeypatch):
         real = importlib.util.find_spec
         monkeypatch.setattr(importlib.util, "find_spec",
@@ -122,6 +129,39 @@ class TestCpuXFeatPreset:
         assert c.backbone.coarse_dim == small.backbone.coarse_dim and c.transformer == small.transformer
         assert PoseMatcherConfig.from_json(c.to_json()) == c
 
+    def test_trained_parameter_count(self):
+        # config.py documents 764,550 trained parameters of cpu_xfeat: the projections and everything after them
+        m = build_model("cpu_xfeat", pretrained=False)
+        assert f"{sum(p.numel() for p in m.parameters() if p.requires_grad):,}" == "764,550"
+        ft = build_model("cpu_xfeat_ft", pretrained=False)
+        assert all(p.requires_grad for p in ft.parameters())
+
+    def test_old_configs_read_as_resnet(self):
+        # weights files written before the backbone kinds existed have no kind / frozen / pretrained keys
+        d = PoseMatcherConfig.preset("cpu_small").to_dict()
+        for k in ("kind", "frozen", "pretrained"):
+            del d["backbone"][k]
+        assert PoseMatcherConfig.from_dict(d) == PoseMatcherConfig.preset("cpu_small")
+
+    def test_frozen_weights_start_a_fine_tuned_model(self, tmp_path):
+        frozen = build_model(_cfg(pretrained=False), use_kernels=False)
+        w = tmp_path / "frozen.safetensors"
+        frozen.save_weights(w)
+        ft = build_model("cpu_xfeat_ft", use_kernels=False, weights=w)
+        key = "block2.1.layer.0.weight"
+        assert torch.equal(ft.backbone.state_dict()[key], frozen.backbone.state_dict()[key])
+        assert ft.backbone.block2[1].layer[0].weight.requires_grad
+        other = build_model(dataclasses.replace(PoseMatcherConfig.preset("cpu_xfeat_ft"), coarse=dataclasses.replace(
+            PoseMatcherConfig.preset("cpu_xfeat_ft").coarse, temperature=0.2)), use_kernels=False, pretrained=False)
+        with pytest.raises(ValueError, match="differs"):
+            other.load_weights(w)
+
+    def test_gray_input_accepted(self):
+        m = build_model(_cfg(pretrained=False), use_kernels=False).eval()
+        m._check_image("image", torch.rand(1, 1, 64, 64), "[B, 1, H, W]")
+        with pytest.raises(ValueError, match="channels"):
+            m._check_image("image", torch.rand(1, 2, 64, 64), "[B, C, H, W]")
+
     def test_bad_backbone_settings(self):
         with pytest.raises(ValueError, match="backbone.kind"):
             BackboneConfig(kind="vgg")
@@ -129,6 +169,8 @@ class TestCpuXFeatPreset:
             BackboneConfig(frozen=True)
         with pytest.raises(TypeError, match="backbone.frozen"):
             BackboneConfig(kind="xfeat", frozen=1)
+        with pytest.raises(ValueError, match="backbone.grayscale"):
+            BackboneConfig(kind="xfeat", grayscale=True)
 
     def test_build_loads_pretrained_and_round_trips(self, tmp_path, monkeypatch):
         p, sd = _xfeat_file(tmp_path)
@@ -158,4 +200,5 @@ class TestCpuXFeatPreset:
                 (p.grad is None or not p.grad.abs().sum() > 0)]
         assert dead == []
         assert all(p.grad is None for p in model.backbone.trunk_parameters())
+        assert not model.backbone.block1.training and model.layers.training  # the trunk stays in eval mode
         assert model.backbone.proj_c.weight.grad.abs().sum() > 0
