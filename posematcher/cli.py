@@ -132,7 +132,7 @@ def _floats(n: int, what: str):
 
 def _network_flags(p) -> None:
     p.add_argument("--weights", default=None,
-                   help="network weights (.safetensors); default: posematcher/weights/cpu_small.safetensors when "
+                   help="network weights (.safetensors); default: posematcher/weights/cpu_xfeat_ft.safetensors when "
                         "present, else a seeded random initialisation (with a notice); 'random' forces it")
     p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops instead of the C++ kernels")
     p.add_argument("--grayscale", action="store_true",

@@ -2,7 +2,7 @@
 
 ``weights`` everywhere in :mod:`posematcher.pose` and the CLI means:
 
-* ``None``: the shipped weights :data:`DEFAULT_WEIGHTS` (``posematcher/weights/cpu_small.safetensors``) when the
+* ``None``: the shipped weights :data:`DEFAULT_WEIGHTS` (``posematcher/weights/cpu_xfeat_ft.safetensors``) when the
   file is present; otherwise a seeded random initialisation of the ``cpu_small`` preset, with a one-line notice
   (:data:`NO_WEIGHTS_NOTICE`) through ``warnings`` (poses are then meaningless, but every stage runs).
 * ``"random"``: the seeded random initialisation, without the notice.
@@ -32,7 +32,7 @@ __all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "INFERENC
            "weights_id", "load_model", "apply_overrides", "config_of_weights", "inference_settings",
            "record_inference_settings"]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_small.safetensors"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_xfeat_ft.safetensors"
 NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is missing): using a seeded random "
                      f"initialisation of the cpu_small network, so poses will be essentially random; train with "
                      f"`posematcher train` and pass --weights FILE (or copy it there)")
@@ -176,7 +176,7 @@ def _architecture(cfg):
         if part == "transformer":
             vals["prune_keep"] = (0.5,) * (sub.n_layers - 1)
         ch[part] = dataclasses.replace(sub, **vals)
-    return dataclasses.replace(cfg, name="-", **ch)
+    return dataclasses.replace(cfg.weights_layout(), name="-", **ch)
 
 
 def load_model(weights: str | Path | None = None, preset: str = "cpu_small", use_kernels: bool = True,

@@ -1,5 +1,5 @@
 """The shipped weights through the default path: ``evaluate`` / ``PoseEstimator`` with no weights argument and no
-settings load ``posematcher/weights/cpu_small.safetensors`` with the inference settings recorded in it, and
+settings load ``posematcher/weights/cpu_xfeat_ft.safetensors`` with the inference settings recorded in it, and
 estimate poses of a small fixed rendered object (a procedurally textured box at random rolls, never trained on)
 far better than random weights.  A broken weights file, settings drift or a silent fallback to random weights
 fails here."""
@@ -9,11 +9,12 @@ import pytest
 
 from posematcher.pose import weights as W
 
-# ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC (2026-12-17): the shipped weights with their
-# recorded settings 0.875 (7 of 8; session 4's 12 query rotations without template copies 1.0, session 3's 8
-# hypotheses 0.75); the same weights with one rotation and no template copies (settings lost) 0.375; random weights
-# 0 (no match reaches the threshold).  The floor, 4 of 8, leaves room for BLAS/CPU differences and still fails
-# when the settings are dropped.
+# ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC: the default cpu_xfeat_ft weights with their
+# recorded settings 1.0 (8 of 8, 2026-12-18); the previous default cpu_small 1.0 with the same settings (session 7's
+# PnP) and 0.875 before them (session 4's 12 query rotations without template copies 1.0, session 3's 8 hypotheses
+# 0.75); cpu_small with one rotation and no template copies (settings lost) 0.375; random weights 0 (no match
+# reaches the threshold).  The floor, 4 of 8, leaves room for BLAS/CPU differences and still fails when the
+# settings are dropped.
 FLOOR = 0.5
 
 
@@ -35,6 +36,7 @@ def test_shipped_weights_are_the_default_and_carry_their_settings():
     # rotation handling: query rotation hypotheses and/or rotated copies in the template
     assert len(s["rotations"]) * len(s["template_rotations"]) > 1 and s["refine"] in ("none", "3d", "2d")
     assert wid.startswith("sha256:")
+    assert model.config.backbone.kind == "xfeat" and W.DEFAULT_WEIGHTS.name == "cpu_xfeat_ft.safetensors"
 
 
 def test_shipped_weights_estimate_poses(box_bench, tmp_path):
