@@ -24,6 +24,7 @@ rendered queries of one object of a benchmark, kernel and pure-torch paths, with
 the estimator's own (``crop``, ``retrieval_pass1``, ``model``, ``pnp``, ``refine``, ``total``)::
 
     python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10 [--json FILE]
+        [--weights posematcher/weights/cpu_small.safetensors]        # another weights file, for comparison
 """
 from __future__ import annotations
 
@@ -151,11 +152,12 @@ STAGES = ("crop", "backbone", "io_layers", "matcher", "retrieval_pass1", "model"
 
 
 def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, settings: dict,
-             template_rotations: tuple[float, ...] | None = None) -> list[dict]:
+             template_rotations: tuple[float, ...] | None = None, weights: str | None = None) -> list[dict]:
     """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
     hypotheses included; ``settings`` changes some) on the first ``queries`` test queries of object ``obj_id`` of
     a BOP benchmark (e.g. the HOPE one-shot set); the template (rotated copies: ``template_rotations``, None =
-    the weights' setting) is built once (or loaded from ``templates``) outside the timing."""
+    the weights' setting) is built once (or loaded from ``templates``) outside the timing.  ``weights``: another
+    weights file than the shipped default (its own recorded settings apply)."""
     import statistics
 
     import torch
@@ -165,7 +167,7 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
     from posematcher.pose.weights import inference_settings, load_model
 
     torch.set_num_threads(threads)
-    model, wid = load_model(None)
+    model, wid = load_model(weights)
     rots = [float(a) for a in (template_rotations or inference_settings(model)["template_rotations"])]
     tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
     tpl = Template.load(tp) if tp is not None and tp.is_file() else None
@@ -237,6 +239,8 @@ if __name__ == "__main__":
     ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
     ap.add_argument("--template-rotations", default=None, metavar="DEG,DEG,...",
                     help="--shipped: rotated copies of the reference crops in the template (default: the weights')")
+    ap.add_argument("--weights", default=None, metavar="FILE",
+                    help="--shipped: time this weights file instead of the default one (e.g. an earlier default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="--shipped: an estimator setting other than the weights' (e.g. first_pass_points=8192)")
     a = ap.parse_args()
@@ -250,7 +254,7 @@ if __name__ == "__main__":
         rows = [r for t in (int(x) for x in a.threads.split(","))
                 for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, settings,
                                   tuple(float(x) for x in a.template_rotations.split(","))
-                                  if a.template_rotations else None)]
+                                  if a.template_rotations else None, a.weights)]
         if a.json:
             import json
 
@@ -260,6 +264,7 @@ if __name__ == "__main__":
             Path(a.json).write_text(json.dumps({"bench": "bm_pipeline --shipped", "cpu": cpu_model_name(),
                                                 "simd": simd_level(), "load_average_at_start": round(load, 2),
                                                 "benchmark": Path(a.shipped).name, "obj_id": a.obj_id,
+                                                "weights": a.weights or "default",
                                                 "rows": rows}, indent=1) + "\n")
         raise SystemExit(0)
     print("| path | precision | threads | points | crop | model | pnp | refine | total |\n"
