@@ -20,7 +20,8 @@ from .sampler import QueriesPerObject
 from .checkpoint import latest_checkpoint
 from .trainer import Trainer
 
-__all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "build_loss", "train_from_config"]
+__all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "build_loss", "starts_fresh",
+           "train_from_config"]
 
 
 def split_objects(obj_ids: list[int], val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
@@ -100,6 +101,14 @@ def build_loss(cfg: TrainConfig) -> PoseMatcherLoss:
     return PoseMatcherLoss(LossConfig(refine_weight=cfg.refine_weight, prune_weight=cfg.prune_weight))
 
 
+def starts_fresh(cfg: TrainConfig, resume: bool = False) -> bool:
+    """Whether a run of ``cfg`` starts from its initialisation: no ``init_weights`` and, with ``resume``, no
+    checkpoint in ``cfg.out`` to continue.  Only then does a pretrained backbone (``cpu_xfeat*``) read its file."""
+    if cfg.init_weights:
+        return False
+    return not (resume and latest_checkpoint(Path(cfg.out) / "checkpoints") is not None)
+
+
 def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: float | None = None,
                       stop_at_step: int | None = None) -> dict[str, Any]:
     """Builds the model, loss and data of ``cfg`` and trains (this process's part under torchrun); see
@@ -113,9 +122,8 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
             torch.set_num_threads(cfg.threads)
         train_set, val_set, points = build_datasets(cfg)
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
-        # a pretrained backbone reads its file only when nothing else will overwrite it (init weights, a checkpoint)
-        restored = bool(cfg.init_weights) or (resume and latest_checkpoint(Path(cfg.out) / "checkpoints") is not None)
-        model = build_model(cfg.model, use_kernels=cfg.use_kernels, pretrained=False if restored else None)
+        model = build_model(cfg.model, use_kernels=cfg.use_kernels,
+                            pretrained=None if starts_fresh(cfg, resume) else False)
         if cfg.init_weights:
             model.load_weights(cfg.init_weights)
 

@@ -25,3 +25,24 @@ class TestBuildLoss:
 
         assert build_loss(TrainConfig()).config.refine_weight == 100.0
         assert build_loss(TrainConfig(refine_weight=10.0)).config.refine_weight == 10.0
+
+
+class TestStartsFresh:
+    """Whether a run reads a pretrained backbone's file: only when no weights will overwrite it."""
+
+    def test_fresh_init_weights_and_resume(self, tmp_path):
+        import torch
+        from safetensors.torch import save_file
+
+        from posematcher.train import TrainConfig
+        from posematcher.train.build import starts_fresh
+        from posematcher.train.checkpoint import FORMAT
+
+        cfg = TrainConfig.preset("cpu_small").replace(model="cpu_xfeat_ft", out=str(tmp_path / "run"))
+        assert starts_fresh(cfg) and starts_fresh(cfg, resume=True)  # --resume with nothing to resume yet
+        assert not starts_fresh(cfg.replace(init_weights=str(tmp_path / "w.safetensors")))
+        ck = tmp_path / "run" / "checkpoints"
+        ck.mkdir(parents=True)
+        save_file({"x": torch.zeros(1)}, str(ck / "step_000000010.safetensors"),
+                  metadata={"format": FORMAT})
+        assert not starts_fresh(cfg, resume=True) and starts_fresh(cfg, resume=False)
