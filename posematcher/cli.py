@@ -350,6 +350,15 @@ def _estimator_flags(p) -> None:
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
     p.add_argument("--crop-size", type=int, default=None, help="query crop size (default: the weights' setting)")
+    p.add_argument("--robust-px", type=float, default=None,
+                   help="the PnP pose's final Huber refinement over the matches within 2x the threshold, its scale "
+                        "in crop pixels (0: off; default 4)")
+    p.add_argument("--merge-deg", type=float, default=None,
+                   help="PnP on the pooled inliers of the two best candidates when their poses agree within this "
+                        "many degrees (and 10 %% of the distance); 0: off (default 20)")
+    p.add_argument("--subcell-temperature", type=float, default=None,
+                   help="sub-cell keypoints, the softmax over the 3x3 cells around each match at this temperature "
+                        "(0: cell centres; default 0)")
     p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
                    help="network precision of the estimator (bf16: CPU autocast; auto: bf16 only where the CPU has "
                         "native bf16; default fp32)")
@@ -366,10 +375,10 @@ def _angles(text: str) -> tuple[float, ...]:
 
 
 def _estimator_kw(args) -> dict:
-    """The estimator settings given on the command line (the others come with the weights)."""
-    from .pose.estimator import WEIGHTS_SETTINGS
+    """The estimator settings given on the command line (the others come with the weights or the estimator)."""
+    from .pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
 
-    kw = {k: getattr(args, k) for k in WEIGHTS_SETTINGS if getattr(args, k) is not None}
+    kw = {k: getattr(args, k) for k in (*WEIGHTS_SETTINGS, *ESTIMATOR_SETTINGS) if getattr(args, k) is not None}
     kw["precision"] = args.precision
     return kw
 
@@ -386,11 +395,6 @@ def add_estimate(sub) -> None:
     p.add_argument("--bbox", type=_floats(4, "x,y,w,h"), default=None,
                    help="object box x,y,w,h in pixels (default: the whole image)")
     p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
-    p.add_argument("--robust-px", type=float, default=None,
-                   help="the PnP pose's final Huber refinement, its scale in crop pixels (0: off; default 4)")
-    p.add_argument("--merge-deg", type=float, default=None,
-                   help="PnP on the pooled inliers of the two best candidates when their poses agree within this "
-                        "many degrees (0: off; default 20)")
     _estimator_flags(p)
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
@@ -413,9 +417,7 @@ def _run_estimate(args) -> int:
 
     est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels,
                         overrides=network_overrides(refine=args.refine) or None,
-                        reproj_px=args.reproj_px,
-                        **{k: v for k, v in (("robust_px", args.robust_px), ("merge_deg", args.merge_deg))
-                           if v is not None}, **_estimator_kw(args))
+                        reproj_px=args.reproj_px, **_estimator_kw(args))
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
@@ -470,15 +472,6 @@ def add_evaluate(sub) -> None:
                    help="rotated copies of every reference crop in the template, degrees (0 = none; default: the "
                         "weights' setting)")
     p.add_argument("--reproj-px", type=float, default=None, help="PnP RANSAC threshold, crop pixels")
-    p.add_argument("--robust-px", type=float, default=None,
-                   help="posematcher: the PnP pose's final Huber refinement over the matches within 2x the "
-                        "threshold, its scale in crop pixels (0: off; default 4)")
-    p.add_argument("--merge-deg", type=float, default=None,
-                   help="posematcher: PnP on the pooled inliers of the two best candidates when their poses agree "
-                        "within this many degrees (and 10 %% of the distance); 0: off (default 20)")
-    p.add_argument("--subcell-temperature", type=float, default=None,
-                   help="posematcher: sub-cell keypoints, the softmax over the 3x3 cells around each match at this "
-                        "temperature (0: cell centres; default 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--viz", default=None, metavar="DIR", help="write visualisation PNGs here")
     p.add_argument("--viz-max", type=int, default=5, help="visualisations per object (default 5)")
@@ -491,6 +484,7 @@ def add_evaluate(sub) -> None:
 
 def _run_evaluate(args) -> int:
     from posematcher.eval import EvalConfig, evaluate
+    from posematcher.pose.estimator import ESTIMATOR_SETTINGS
 
     _threads(args)
     out = args.out or f"runs/eval_{args.method}"
@@ -505,9 +499,8 @@ def _run_evaluate(args) -> int:
                      first_pass_layers=args.first_pass_layers,
                      corr_window=args.corr_window, corr_temperature=args.corr_temperature, refine=args.refine,
                      grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
-                     reproj_px=args.reproj_px, robust_px=args.robust_px,
-                     subcell_temperature=args.subcell_temperature, merge_deg=args.merge_deg, seed=args.seed,
-                     viz_dir=args.viz,
+                     reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz,
+                     **{k: getattr(args, k) for k in ESTIMATOR_SETTINGS},
                      viz_max=args.viz_max,
                      templates_dir=args.templates)
     evaluate(args.bop, out, cfg, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))

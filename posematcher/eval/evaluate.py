@@ -40,8 +40,6 @@ from ..model.config import network_overrides as _network_overrides
 __all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
 
 METHODS = ("posematcher", "sift")
-# EstimatorConfig settings evaluate can override that the weights do not record (None: the estimator's default)
-_ESTIMATOR_ONLY = ("robust_px", "subcell_temperature", "merge_deg")
 
 
 @dataclass(frozen=True)
@@ -91,9 +89,9 @@ class EvalConfig:
             raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
-        from ..pose.estimator import WEIGHTS_SETTINGS, EstimatorConfig
+        from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS, EstimatorConfig
 
-        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, *_ESTIMATOR_ONLY)
+        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, *ESTIMATOR_SETTINGS)
                  if getattr(self, k) is not None}
         EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
         if not 0 < self.template_percent <= 100:
@@ -292,7 +290,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     from ..data.bop import BopDataset
     from ..ops import ModelIndex
     from ..pose import PoseEstimator, ReferenceViews, SiftEstimator, Template, build_template
-    from ..pose.estimator import WEIGHTS_SETTINGS
+    from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
     from ..pose.weights import load_model
     from . import report
     from .metrics import model_points_for_metrics, pose_errors, rates, summary_dict
@@ -394,7 +392,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                         "precision": cfg.precision}
                 if cfg.reproj_px is not None:
                     ecfg["reproj_px"] = cfg.reproj_px
-                for k in _ESTIMATOR_ONLY:
+                for k in ESTIMATOR_SETTINGS:
                     if getattr(cfg, k) is not None:
                         ecfg[k] = getattr(cfg, k)
                 est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)

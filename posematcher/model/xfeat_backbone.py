@@ -76,7 +76,6 @@ class XFeatBackbone(nn.Module):
     def __init__(self, coarse_dim: int, fine_dim: int, frozen: bool = True) -> None:
         super().__init__()
         self.frozen = bool(frozen)
-        self.coarse_dim, self.fine_dim = coarse_dim, fine_dim
         self.norm = nn.InstanceNorm2d(1)
         self.skip1 = nn.Sequential(nn.AvgPool2d(4, stride=4), nn.Conv2d(1, 24, 1))
         self.block1 = nn.Sequential(_Basic(1, 4), _Basic(4, 8, 2), _Basic(8, 8), _Basic(8, 24, 2))
@@ -111,11 +110,10 @@ class XFeatBackbone(nn.Module):
         if not isinstance(sd, dict):
             raise ValueError(f"path: expected a state dict in {p}, got {type(sd).__name__}")
         trunk = {k: v for k, v in sd.items() if k.split(".", 1)[0] in _TRUNK}
-        own = {k for k in self.state_dict() if k.split(".", 1)[0] in _TRUNK}
-        missing = sorted(own - set(trunk))
+        own_sd = self.state_dict()
+        missing = sorted(k for k in own_sd if k.split(".", 1)[0] in _TRUNK and k not in trunk)
         if missing:
             raise ValueError(f"path: {p} is not an XFeat state dict (missing {missing[:3]}...)")
-        own_sd = self.state_dict()
         bad = [k for k in trunk if k not in own_sd or own_sd[k].shape != trunk[k].shape]
         if bad:
             raise ValueError(f"path: {p} is not an XFeat state dict (unexpected or mis-shaped {bad[:3]}...)")

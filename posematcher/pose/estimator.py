@@ -56,6 +56,9 @@ REFINE_MODES = ("3d", "2d", "none")
 # expose (None there = the weights' setting).
 WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
                     "first_pass_layers", "corr_window", "corr_temperature")
+# EstimatorConfig fields the weights do not record that `evaluate` and the CLI also expose (None there = this
+# class's default).
+ESTIMATOR_SETTINGS = ("robust_px", "subcell_temperature", "merge_deg")
 from ..ops.cpu import PRECISIONS, resolve_precision
 
 
