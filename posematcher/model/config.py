@@ -251,11 +251,12 @@ class PoseMatcherConfig:
             raise ValueError(f"refiner.nhead: fine_dim {cf} is not divisible by nhead {self.refiner.nhead}")
 
     def weights_layout(self) -> "PoseMatcherConfig":
-        """This config without its name and the fields that only say how a backbone trains (``backbone.frozen``,
-        ``backbone.pretrained``): two configs with equal layouts load each other's weights (e.g. a frozen
-        ``cpu_xfeat`` file as the start of a ``cpu_xfeat_ft`` run)."""
-        return dataclasses.replace(self, name="-", backbone=dataclasses.replace(self.backbone, frozen=False,
-                                                                                pretrained=False))
+        """This config without its name and the fields that only say how the network trains (``backbone.frozen``,
+        ``backbone.pretrained``, ``transformer.prune_keep_gt``): two configs with equal layouts load each other's
+        weights (e.g. a frozen ``cpu_xfeat`` file as the start of a ``cpu_xfeat_ft`` run)."""
+        return dataclasses.replace(self, name="-",
+                                   backbone=dataclasses.replace(self.backbone, frozen=False, pretrained=False),
+                                   transformer=dataclasses.replace(self.transformer, prune_keep_gt=True))
 
     # ---- presets -------------------------------------------------------------------------------------------
     @staticmethod

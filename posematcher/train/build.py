@@ -20,7 +20,7 @@ from .sampler import QueriesPerObject
 from .checkpoint import latest_checkpoint
 from .trainer import Trainer
 
-__all__ = ["split_objects", "three_view_config", "build_datasets", "ModelPoints", "build_loss", "starts_fresh",
+__all__ = ["split_objects", "three_view_config", "model_config", "build_datasets", "ModelPoints", "build_loss", "starts_fresh",
            "train_from_config"]
 
 
@@ -95,6 +95,18 @@ def build_datasets(cfg: TrainConfig) -> tuple[Any, Any, ModelPoints | None]:
     return train_set, val_set, points
 
 
+def model_config(cfg: TrainConfig):
+    """The run's :class:`posematcher.model.PoseMatcherConfig`: the ``cfg.model`` preset with the training-only
+    options of the run (``prune_keep_gt``)."""
+    from ..model.config import PRESETS, PoseMatcherConfig
+
+    if cfg.model not in PRESETS:
+        raise ValueError(f"model: expected one of {tuple(PRESETS)}, got {cfg.model!r}")
+    base = PoseMatcherConfig.preset(cfg.model)
+    return dataclasses.replace(base, transformer=dataclasses.replace(base.transformer,
+                                                                     prune_keep_gt=cfg.prune_keep_gt))
+
+
 def build_loss(cfg: TrainConfig) -> PoseMatcherLoss:
     """The run's loss: :class:`PoseMatcherLoss` with ``alpha = cfg.refine_weight`` and ``cfg.prune_weight``
     (other weights: LoFTR's)."""
@@ -122,7 +134,7 @@ def train_from_config(cfg: TrainConfig, resume: bool = False, time_limit_s: floa
             torch.set_num_threads(cfg.threads)
         train_set, val_set, points = build_datasets(cfg)
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
-        model = build_model(cfg.model, use_kernels=cfg.use_kernels,
+        model = build_model(model_config(cfg), use_kernels=cfg.use_kernels,
                             pretrained=None if starts_fresh(cfg, resume) else False)
         if cfg.init_weights:
             model.load_weights(cfg.init_weights)

@@ -87,6 +87,9 @@ class TrainConfig:
             initialisation); a resumed run takes its checkpoint's.
         prune_weight: weight of the focal loss on each pruned layer's confidences, the pruning score
             (:class:`posematcher.train.losses.LossConfig`; paper: none, 0).
+        prune_keep_gt: keep every ground-truth-matched point through pruning in training
+            (``TransformerConfig.prune_keep_gt`` of the model; True, the model presets' value, protects them; False
+            prunes in training as at inference, by the score alone).
         inplane_rot_deg: the query camera is rolled about its optical axis by U(-this, this) degrees
             (:class:`posematcher.data.ThreeViewConfig`; 0 = the paper's sampling, no roll).
         extra_templates: more templates per sample beside T+ and T-, views within ``extra_max_deg`` of the query
@@ -135,6 +138,7 @@ class TrainConfig:
     init_weights: str = ""
     inplane_rot_deg: float = 0.0
     prune_weight: float = 0.0
+    prune_keep_gt: bool = True
     extra_templates: int = 0
     extra_max_deg: float = 45.0
     channels_last: bool = False
@@ -156,7 +160,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.model, str) or not self.model:
             raise ValueError(f"model: expected a model preset name such as 'paper' or 'cpu_small', got {self.model!r}")
-        for name in ("use_kernels", "channels_last", "find_unused_parameters", "progress"):
+        for name in ("use_kernels", "channels_last", "find_unused_parameters", "progress", "prune_keep_gt"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         for name in ("data", "out", "split", "val_data", "init_weights"):

@@ -46,3 +46,31 @@ class TestStartsFresh:
         save_file({"x": torch.zeros(1)}, str(ck / "step_000000010.safetensors"),
                   metadata={"format": FORMAT})
         assert not starts_fresh(cfg, resume=True) and starts_fresh(cfg, resume=False)
+
+
+class TestModelConfig:
+    """The run's network config: the preset, with the run's training-only options."""
+
+    def test_preset_and_prune_keep_gt(self, tmp_path):
+        from posematcher.model import build_model
+        from posematcher.model.config import PoseMatcherConfig
+        from posematcher.train import TrainConfig
+        from posematcher.train.build import model_config
+
+        cfg = TrainConfig.preset("cpu_small").replace(model="cpu_xfeat_ft")
+        assert model_config(cfg) == PoseMatcherConfig.preset("cpu_xfeat_ft")
+        off = model_config(cfg.replace(prune_keep_gt=False))
+        assert off.transformer.prune_keep_gt is False and off.name == "cpu_xfeat_ft"
+        # a training-only field: the run's weights load into the preset's network
+        build_model(off, pretrained=False).save_weights(tmp_path / "w.safetensors")
+        build_model("cpu_xfeat_ft", pretrained=False).load_weights(tmp_path / "w.safetensors")
+
+    def test_parse_and_bad_values(self):
+        from posematcher.train import TrainConfig
+        from posematcher.train.build import model_config
+
+        assert TrainConfig.parse_value("prune_keep_gt", "false") is False
+        with pytest.raises(TypeError, match="prune_keep_gt"):
+            TrainConfig(prune_keep_gt=0)
+        with pytest.raises(ValueError, match="model"):
+            model_config(TrainConfig(model="nope"))
