@@ -20,8 +20,8 @@ from .sampler import QueriesPerObject
 from .checkpoint import latest_checkpoint
 from .trainer import Trainer
 
-__all__ = ["split_objects", "three_view_config", "model_config", "build_datasets", "ModelPoints", "build_loss", "starts_fresh",
-           "train_from_config"]
+__all__ = ["split_objects", "three_view_config", "model_config", "build_datasets", "ModelPoints", "build_loss",
+           "starts_fresh", "train_from_config"]
 
 
 def split_objects(obj_ids: list[int], val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
