@@ -42,7 +42,20 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["BACKBONE_KINDS", "BackboneConfig", "TransformerConfig", "CoarseConfig", "FineConfig", "RefinerConfig",
-           "PoseMatcherConfig", "PRESETS", "LAYER_TYPES", "network_overrides"]
+           "PoseMatcherConfig", "PRESETS", "LAYER_TYPES", "INFERENCE_FIELDS", "TRAINING_FIELDS", "network_overrides"]
+
+# Config fields that never change the state dict.  Inference-only: the pruning amount, the match threshold, the
+# refined set size; training-only: how the backbone trains and whether pruning protects the ground truth.  A
+# weights file loads into a network that differs from its saved config in these only (weights_layout).
+INFERENCE_FIELDS: dict[str, tuple[str, ...]] = {
+    "transformer": ("prune_keep",),
+    "coarse": ("threshold",),
+    "refiner": ("num_matches", "pad_gt"),
+}
+TRAINING_FIELDS: dict[str, tuple[str, ...]] = {
+    "backbone": ("frozen", "pretrained"),
+    "transformer": ("prune_keep_gt",),
+}
 
 LAYER_TYPES = ("io", "onepose")
 _SCALES = ("sqrt_dim", "cosine")
@@ -251,12 +264,18 @@ class PoseMatcherConfig:
             raise ValueError(f"refiner.nhead: fine_dim {cf} is not divisible by nhead {self.refiner.nhead}")
 
     def weights_layout(self) -> "PoseMatcherConfig":
-        """This config without its name and the fields that only say how the network trains (``backbone.frozen``,
-        ``backbone.pretrained``, ``transformer.prune_keep_gt``): two configs with equal layouts load each other's
-        weights (e.g. a frozen ``cpu_xfeat`` file as the start of a ``cpu_xfeat_ft`` run)."""
-        return dataclasses.replace(self, name="-",
-                                   backbone=dataclasses.replace(self.backbone, frozen=False, pretrained=False),
-                                   transformer=dataclasses.replace(self.transformer, prune_keep_gt=True))
+        """This config without its name, its :data:`INFERENCE_FIELDS` and its :data:`TRAINING_FIELDS` (reset to
+        their defaults): two configs with equal layouts load each other's weights (e.g. a frozen ``cpu_xfeat``
+        file as the start of a ``cpu_xfeat_ft`` run, or a file with another match threshold)."""
+        changes = {}
+        for part in {*INFERENCE_FIELDS, *TRAINING_FIELDS}:
+            sub = getattr(self, part)
+            names = (*INFERENCE_FIELDS.get(part, ()), *TRAINING_FIELDS.get(part, ()))
+            vals = {f.name: f.default for f in dataclasses.fields(sub) if f.name in names}
+            if "prune_keep" in vals:                 # one value a pruned layer: its length is the architecture's
+                vals["prune_keep"] = (0.5,) * (sub.n_layers - 1)
+            changes[part] = dataclasses.replace(sub, **vals)
+        return dataclasses.replace(self, name="-", **changes)
 
     # ---- presets -------------------------------------------------------------------------------------------
     @staticmethod

@@ -37,13 +37,9 @@ NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is miss
                      f"initialisation of the cpu_small network, so poses will be essentially random; train with "
                      f"`posematcher train` and pass --weights FILE (or copy it there)")
 
-# Config fields that only change inference (pruning amount, match threshold, refined set size): a weights file
-# loads into a network that differs from its saved config in these only.
-INFERENCE_FIELDS: dict[str, tuple[str, ...]] = {
-    "transformer": ("prune_keep", "prune_keep_gt"),
-    "coarse": ("threshold",),
-    "refiner": ("num_matches", "pad_gt"),
-}
+# Config fields that only change inference (pruning amount, match threshold, refined set size); their home is
+# the model config, next to the training-only ones (PoseMatcherConfig.weights_layout).
+from ..model.config import INFERENCE_FIELDS  # noqa: E402  (re-exported)
 
 
 # Inference settings that travel with the weights (``PoseMatcher.inference``, the ``"inference"`` metadata of the
@@ -164,21 +160,6 @@ def apply_overrides(cfg, overrides: Mapping[str, Mapping[str, Any]] | None):
     return dataclasses.replace(cfg, **changes)
 
 
-def _architecture(cfg):
-    """``cfg`` with the inference-only fields reset to a fixed value (for comparing architectures)."""
-    from ..model.config import PoseMatcherConfig
-
-    ref = PoseMatcherConfig.preset("cpu_small") if cfg.name == "cpu_small" else PoseMatcherConfig()
-    ch = {}
-    for part, fields in INFERENCE_FIELDS.items():
-        sub = getattr(cfg, part)
-        vals = {f: getattr(getattr(ref, part), f) for f in fields}
-        if part == "transformer":
-            vals["prune_keep"] = (0.5,) * (sub.n_layers - 1)
-        ch[part] = dataclasses.replace(sub, **vals)
-    return dataclasses.replace(cfg.weights_layout(), name="-", **ch)
-
-
 def load_model(weights: str | Path | None = None, preset: str = "cpu_small", use_kernels: bool = True,
                overrides: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0, config=None):
     """Builds the network in eval mode and returns ``(model, weights_id)``.
@@ -209,7 +190,7 @@ def load_model(weights: str | Path | None = None, preset: str = "cpu_small", use
         return model.eval(), weights_id(None, cfg.name, seed)
     saved = config_of_weights(path)
     cfg = apply_overrides(saved if config is None else config, overrides)
-    if _architecture(cfg) != _architecture(saved):
+    if cfg.weights_layout() != saved.weights_layout():
         raise ValueError(f"weights: {str(path)!r} was trained with config {saved.to_dict()}; the requested network "
                          f"{cfg.to_dict()} differs in architecture (grayscale input, layer type, 2D fine matcher "
                          f"or sizes need weights trained that way)")

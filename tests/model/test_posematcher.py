@@ -580,5 +580,14 @@ class TestWeights:
         with pytest.raises(ValueError, match="weights: .* differs"):
             build_model(tiny_model_config(coarse={"temperature": 0.2}), weights=path)
 
+    def test_state_free_fields_may_differ(self, tmp_path):
+        # the match threshold (inference-only) and the pruning's GT protection (training-only) leave the state
+        # dict as it is: such a file loads
+        path = tmp_path / "w.safetensors"
+        tiny().save_weights(path)
+        m = build_model(tiny_model_config(coarse={"threshold": 0.01}, transformer={"prune_keep_gt": False}),
+                        weights=path)
+        assert m.config.coarse.threshold == 0.01 and m.config.transformer.prune_keep_gt is False
+
     def test_config_kept(self):
         assert isinstance(tiny().config, PoseMatcherConfig)
