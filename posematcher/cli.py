@@ -72,6 +72,9 @@ def add_render(sub) -> None:
     p.add_argument("--print-textures", type=float, default=0.0, metavar="P",
                    help="fraction of the procedurally textured objects that get a packaging-like print texture "
                         "(text, logos, colour blocks; default 0)")
+    p.add_argument("--plain-textures", type=float, default=0.0, metavar="P",
+                   help="a further fraction that gets a texture-poor plain colour with a few marks (default 0; "
+                        "with --print-textures at most 1 in all)")
     p.add_argument("--png", action="store_true", help="write rgb as PNG instead of JPEG (BOP pbr uses JPEG)")
     p.add_argument("--overwrite", action="store_true", help="add to an existing cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -85,7 +88,7 @@ def _run_render(args) -> int:
                             inplane_jitter_deg=args.inplane_jitter, seed=args.seed, limit=args.limit,
                             rgb_ext=".png" if args.png else ".jpg", progress=not args.no_progress,
                             overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr),
-                            print_textures=args.print_textures)
+                            print_textures=args.print_textures, plain_textures=args.plain_textures)
     print(f"wrote {s['frames']} frames of {sum(s['objects'].values())} objects ({s['objects']}) to {args.out} "
           f"in {s['seconds']} s" + (f"; skipped {len(s['skipped'])}" if s["skipped"] else ""))
     return 0

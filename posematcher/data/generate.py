@@ -28,7 +28,7 @@ from .bop import BopWriter, mask_bbox, write_detections, write_json
 from .geometry import check_K, fibonacci_sphere, look_at, random_rotation
 from .objects import HOPE_OBJECTS, ObjectModel, ObjectRef, load_object, select
 from .render import BackgroundSampler, Light, Renderer, random_light
-from .textures import evaluation_texture_paths, print_texture
+from .textures import evaluation_texture_paths, plain_texture, print_texture
 from .three_view import distance_for_span
 
 __all__ = ["LINEMOD_K", "render_training_set", "make_benchmark", "make_hope_benchmark", "default_K",
@@ -82,13 +82,16 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                         K: np.ndarray | None = None, span_px: tuple[float, float] = (150.0, 400.0), seed: int = 0,
                         rgb_ext: str = ".jpg", limit: int | None = None, progress: bool = True,
                         overwrite: bool = False, log: Callable[[str], None] | None = None,
-                        print_textures: float = 0.0) -> dict:
+                        print_textures: float = 0.0, plain_textures: float = 0.0) -> dict:
     """Renders ``objects`` (a :func:`~posematcher.data.objects.select` spec or refs) into a BOP ``train_pbr``
     cache at ``out`` (scene id = obj id). Returns a summary dict (also written to ``dataset_info.json``).
 
     ``print_textures``: the fraction (in [0, 1]) of the procedurally textured objects whose texture becomes a
     packaging-like print (:func:`~posematcher.data.textures.print_texture`: text, logos, colour blocks), drawn
     with a generator of its own, so 0 (default) renders exactly what it rendered before the option existed.
+    ``plain_textures``: a further fraction (``print_textures + plain_textures <= 1``) whose texture becomes a
+    texture-poor plain colour with a few marks (:func:`~posematcher.data.textures.plain_texture`), from the same
+    draw (so 0 leaves the print choice and every pose unchanged).
 
     Objects that fail to load are skipped with a message (their obj id stays unused)."""
     refs = select(objects) if isinstance(objects, str) else list(objects)
@@ -105,6 +108,10 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
     if isinstance(print_textures, bool) or not isinstance(print_textures, (int, float)) \
             or not 0.0 <= print_textures <= 1.0:
         raise ValueError(f"print_textures: expected a fraction in [0, 1], got {print_textures!r}")
+    if isinstance(plain_textures, bool) or not isinstance(plain_textures, (int, float)) \
+            or not 0.0 <= plain_textures <= 1.0 - print_textures:
+        raise ValueError(f"plain_textures: expected a fraction in [0, 1 - print_textures = {1 - print_textures:g}], "
+                         f"got {plain_textures!r}")
     W, H = int(size[0]), int(size[1])
     K = default_K(W, H) if K is None else check_K(K)
     out = Path(out)
@@ -117,7 +124,7 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
     writer = BopWriter(out, "train_pbr", rgb_ext=rgb_ext)
     dirs = fibonacci_sphere(views)
     t0 = time.perf_counter()
-    n_frames, skipped, per_source, n_print = 0, [], {}, 0
+    n_frames, skipped, per_source, n_print, n_plain = 0, [], {}, 0, 0
     bar = _progress(len(refs) * views, "render", progress)
     try:
         for k, ref in enumerate(refs):
@@ -132,11 +139,15 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                 continue
             for note in obj.notes:
                 log(f"{ref.name}: {note}")
-            if print_textures > 0 and obj.texture_mode == "triplanar":
+            if print_textures + plain_textures > 0 and obj.texture_mode == "triplanar":
                 gp = np.random.default_rng([seed, obj_id, 2])
-                if gp.random() < print_textures:
+                u = gp.random()
+                if u < print_textures:
                     obj = dataclasses.replace(obj, texture=print_texture(gp, 256))
                     n_print += 1
+                elif u < print_textures + plain_textures:
+                    obj = dataclasses.replace(obj, texture=plain_texture(gp, 256))
+                    n_plain += 1
             writer.write_models([obj], [obj_id])
             base_roll = rng.uniform(0.0, 360.0)
             for im_id, d in enumerate(dirs):
@@ -159,6 +170,8 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                "seconds": round(time.perf_counter() - t0, 1)}
     if print_textures > 0:
         summary["print_textures"] = {"fraction": float(print_textures), "objects": n_print}
+    if plain_textures > 0:
+        summary["plain_textures"] = {"fraction": float(plain_textures), "objects": n_plain}
     _write_info(out, {"train_pbr": summary})
     return summary
 

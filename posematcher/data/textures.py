@@ -6,7 +6,8 @@ render cache's and the three-view sampler's backgrounds) uses only ``robosuite``
 images (:func:`evaluation_texture_paths`: the HOPE benchmark's query backgrounds, evaluation data read only by the
 benchmark generators; :data:`HELD_OUT_TEXTURE_SHA256` keeps those 4 out even where LIBERO is not installed).
 Procedural kinds: fractal value noise through a random palette, stripes, checkers, dots, a recoloured material image,
-and a noise-masked mix of two of them. Every generator takes a ``numpy.random.Generator`` so a seed fixes the result.
+and a noise-masked mix of two of them; on request, packaging-like prints (:func:`print_texture`) and texture-poor
+plain colours with a few marks (:func:`plain_texture`). Every generator takes a ``numpy.random.Generator`` so a seed fixes the result.
 
 Example:
     >>> rng = np.random.default_rng(0)
@@ -28,7 +29,7 @@ import numpy as np
 __all__ = [
     "package_dir", "material_image_paths", "evaluation_texture_paths", "HELD_OUT_TEXTURE_SHA256",
     "load_material_images", "value_noise", "noise_texture", "stripes_texture",
-    "checker_texture", "dots_texture", "print_texture", "material_texture", "procedural_texture", "TEXTURE_KINDS",
+    "checker_texture", "dots_texture", "print_texture", "plain_texture", "material_texture", "procedural_texture", "TEXTURE_KINDS",
 ]
 
 TEXTURE_KINDS = ("noise", "stripes", "checker", "dots", "material", "mix")
@@ -206,6 +207,33 @@ def print_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     return np.ascontiguousarray(np.rot90(img, int(rng.integers(0, 4))))
 
 
+def plain_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """Texture-poor: one flat colour with faint low-frequency shading (a peak-to-peak brightness change of 4-12 %)
+    and, on 60 % of draws, one to three small marks (a short word, a line or a disc, at most about a quarter of
+    the texture across) -- the look of mugs, trays, plain boxes and books, or Linemod's objects."""
+    base, mark = _palette(rng, 2)
+    shade = 1.0 + rng.uniform(0.04, 0.12) * (value_noise(rng, size, size, octaves=2) - 0.5)
+    img = (np.clip(base[None, None] * shade[..., None], 0, 1) * 255).astype(np.uint8)
+    if rng.random() < 0.6:
+        col = tuple(int(v) for v in mark * 255)
+        for _ in range(int(rng.integers(1, 4))):
+            c = (int(rng.integers(0, size)), int(rng.integers(0, size)))
+            kind = int(rng.integers(0, 3))
+            if kind == 0:
+                word = "".join(_LETTERS[int(i)] for i in rng.integers(0, len(_LETTERS), int(rng.integers(2, 5))))
+                sc = float(rng.uniform(0.4, 1.0)) * size / 256
+                cv2.putText(img, word, c, _FONTS[int(rng.integers(0, len(_FONTS)))], sc, col, max(1, int(2 * sc)),
+                            cv2.LINE_AA)
+            elif kind == 1:
+                d = rng.normal(size=2)
+                d = (d / max(np.linalg.norm(d), 1e-9) * rng.uniform(size / 32, size / 8)).astype(int)
+                cv2.line(img, (c[0] - d[0], c[1] - d[1]), (c[0] + d[0], c[1] + d[1]), col,
+                         int(rng.integers(1, 4)), cv2.LINE_AA)
+            else:
+                cv2.circle(img, c, int(rng.integers(2, max(3, size // 16))), col, -1, lineType=cv2.LINE_AA)
+    return img
+
+
 def material_texture(rng: np.random.Generator, size: int = 256,
                      materials: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """A random material image, randomly cropped, rotated by a multiple of 90 degrees and hue/saturation shifted.
@@ -231,8 +259,8 @@ def material_texture(rng: np.random.Generator, size: int = 256,
 
 def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | None = None,
                        materials: Sequence[np.ndarray] | None = None) -> np.ndarray:
-    """A texture [size, size, 3] uint8 of ``kind`` (one of ``TEXTURE_KINDS`` or ``"print"``, see
-    :func:`print_texture`; random among ``TEXTURE_KINDS`` if None)."""
+    """A texture [size, size, 3] uint8 of ``kind`` (one of ``TEXTURE_KINDS``, ``"print"`` or ``"plain"``, see
+    :func:`print_texture` and :func:`plain_texture`; random among ``TEXTURE_KINDS`` if None)."""
     if kind is None:
         kind = TEXTURE_KINDS[int(rng.integers(0, len(TEXTURE_KINDS)))]
     if kind == "noise":
@@ -245,6 +273,8 @@ def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | No
         return dots_texture(rng, size)
     if kind == "print":
         return print_texture(rng, size)
+    if kind == "plain":
+        return plain_texture(rng, size)
     if kind == "material":
         return material_texture(rng, size, materials)
     if kind == "mix":
@@ -253,4 +283,4 @@ def procedural_texture(rng: np.random.Generator, size: int = 256, kind: str | No
         m = value_noise(rng, size, size, octaves=3)[..., None]
         m = np.clip((m - 0.5) * rng.uniform(2, 12) + 0.5, 0, 1)
         return (a * m + b * (1 - m)).astype(np.uint8)
-    raise ValueError(f"kind: expected one of {TEXTURE_KINDS + ('print',)} or None, got {kind!r}")
+    raise ValueError(f"kind: expected one of {TEXTURE_KINDS + ('print', 'plain')} or None, got {kind!r}")

@@ -196,3 +196,37 @@ class TestPrintTextures:
             assert ga == gc                                           # the same poses
         with pytest.raises(ValueError, match="print_textures"):
             render_training_set(refs, tmp_path / "d", print_textures=1.5, **kw)
+
+    def test_render_cache_with_plain_textures(self, gl, mesh_files, tmp_path):
+        """plain_textures = 1: every procedurally textured object becomes texture-poor (one chromaticity inside
+        its mask, where shading changes only the brightness), with the default cache's poses; it shares
+        print_textures' budget."""
+        import json
+
+        from posematcher.data.bop import BopDataset
+        from posematcher.data.generate import render_training_set
+        from posematcher.data.objects import ObjectRef
+
+        refs = [ObjectRef(f"file/{p.stem}", "file", p, 1.0) for p in mesh_files]
+        K = np.array([[150.0, 0.0, 63.5], [0.0, 150.0, 63.5], [0.0, 0.0, 1.0]])
+        kw = dict(views=3, size=(128, 128), K=K, span_px=(60.0, 100.0), seed=1, rgb_ext=".png", progress=False)
+        base = render_training_set(refs, tmp_path / "a", **kw)
+        pln = render_training_set(refs, tmp_path / "p", plain_textures=1.0, **kw)
+        assert "plain_textures" not in base and pln["plain_textures"] == {"fraction": 1.0, "objects": len(refs)}
+        da, dp = (BopDataset(tmp_path / n, split="train_pbr") for n in "ap")
+
+        def chroma_spread(d, sid, im):
+            rgb = d.read_rgb(sid, im).astype(np.float64)[d.read_mask(sid, im, 0)]
+            rgb = rgb[rgb.sum(1) > 30]                                 # lit pixels
+            c = rgb / rgb.sum(1, keepdims=True)
+            return float(c.std(0).sum())
+
+        for sid in (1, 2):
+            s_base = np.mean([chroma_spread(da, sid, im) for im in range(3)])
+            s_plain = np.mean([chroma_spread(dp, sid, im) for im in range(3)])
+            assert s_plain < 0.5 * s_base, (sid, s_plain, s_base)
+            ga = json.loads((tmp_path / "a" / "train_pbr" / f"{sid:06d}" / "scene_gt.json").read_text())
+            gp = json.loads((tmp_path / "p" / "train_pbr" / f"{sid:06d}" / "scene_gt.json").read_text())
+            assert ga == gp
+        with pytest.raises(ValueError, match="plain_textures"):
+            render_training_set(refs, tmp_path / "d", print_textures=0.5, plain_textures=0.6, **kw)
