@@ -35,6 +35,7 @@ import dataclasses
 import math
 import numbers
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -401,15 +402,27 @@ class PoseEstimator:
             keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
             jobs = [(cands[i][1], cands[i][2]) for i in keep]
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
+        # the network of every candidate, then their PnPs: side by side on the torch threads (OpenCV and NumPy
+        # release the GIL; each PnP seeds its own thread's RNG, so the results are those of a sequential run)
+        nets = [self._network(hyps[j][1], hyps[j][2], hyps[j][3], first[j], roll) for j, roll in jobs]
+        t0 = time.perf_counter()
+        workers = 1 if cfg.refine == "3d" else min(len(nets), torch.get_num_threads())
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as ex:
+                poses = list(ex.map(lambda a: self._pose(*a), nets))
+        else:
+            poses = [self._pose(*a) for a in nets]
+        wall_pnp = (time.perf_counter() - t0) * 1e3
         results = []
-        for j, roll in jobs:
-            deg, c, Kh, Ah, Rz = hyps[j]
-            res = self._estimate_crop(c, Kh, Ah, first[j], roll)
+        for (j, roll), res in zip(jobs, poses):
+            deg, _, _, _, Rz = hyps[j]
             if Rz is not None:
                 res = _roll_back(res, Rz, deg)
             for key, v in res.timings.items():
                 tm[key] = tm.get(key, 0.0) + v
             results.append(res)
+        if workers > 1:
+            tm["pnp"] = wall_pnp            # the stage's wall time, not the sum of its parallel calls
         order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)   # stable: first wins
         best = results[order[0]]
         if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
@@ -489,6 +502,13 @@ class PoseEstimator:
         """Network, PnP and refinement on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop
         affine ``A``; ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template
         roll only); the pose is that of the camera ``K_crop`` describes."""
+        return self._pose(*self._network(crop, Kc, A, pred1, roll))
+
+    def _network(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None,
+                 roll: int | None = None) -> tuple:
+        """The network part of :meth:`_estimate_crop`: the arguments of :meth:`_pose` (matches in crop pixels,
+        their 3D points, confidences and template indices, ``Kc``, ``A``, the timings so far and, for the 3D
+        refinement, the network's output)."""
         cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -525,7 +545,7 @@ class PoseEstimator:
         tidx = pred["match_idx_o"]
         tidx = (tidx if sel is None else sel[tidx]).numpy()
         tm["model"] = (time.perf_counter() - t0) * 1e3
-        return self._pose(kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None)
+        return kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None
 
     def view_scores(self, pred: dict) -> torch.Tensor:
         """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a

@@ -67,6 +67,50 @@ class TestInjectedMatches:
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # matches are reported in image pixels
         assert set(res.timings) >= {"crop", "model", "pnp", "refine", "total"}
 
+    def test_candidates_pnp_in_parallel_gives_the_sequential_result(self, model, template, monkeypatch):
+        """Several candidates: their PnPs run side by side on the torch threads, each in its own thread, and the
+        pose, inliers and scores are exactly those of a one-thread run."""
+        import threading
+
+        import posematcher.pose.estimator as E
+
+        X, R, t = _object_and_pose(5)
+        rng = np.random.default_rng(5)
+        uv = (X @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        x0, y0 = uv.min(0)
+        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
+        est = PoseEstimator(template, model=model, crop_size=64, refine="none", rotations=(0.0, 90.0, 180.0, 270.0))
+        image = np.zeros((240, 320, 3), np.uint8)
+        _, Kc, _ = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+        kc = (X @ R.T + t) @ Kc.T
+        kc = kc[:, :2] / kc[:, 2:] + rng.normal(0, 0.5, (len(X), 2))
+        kc[:12] = rng.uniform(0, 64, (12, 2))                            # outliers: RANSAC has work to do
+        est.model = _Planted(kc, X)
+        threads = []
+        real = E.solve_pnp
+
+        def spy(*a, **k):
+            threads.append(threading.get_ident())
+            return real(*a, **k)
+
+        monkeypatch.setattr(E, "solve_pnp", spy)
+        n0 = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            one = est.estimate(image, K, bbox)
+            assert len(set(threads)) == 1
+            threads.clear()
+            torch.set_num_threads(2)
+            two = est.estimate(image, K, bbox)
+        finally:
+            torch.set_num_threads(n0)
+        assert len(set(threads)) >= 2 and len(threads) >= 4          # four candidates on two threads (+ a merge)
+        assert one.ok and two.ok and one.rotation_deg == two.rotation_deg
+        assert np.array_equal(one.R, two.R) and np.array_equal(one.t, two.t) and one.score == two.score
+        assert np.array_equal(one.matches["inliers"], two.matches["inliers"])
+        assert two.timings["pnp"] > 0
+
     def test_rotation_hypotheses_pick_the_roll_and_roll_the_pose_back(self, model, template):
         """Four roll hypotheses; the stand-in network matches only in the crop turned by 90 degrees (where a
         marker lands in its top-left corner): that hypothesis wins, and its pose comes back in the query camera."""
@@ -111,14 +155,14 @@ class TestInjectedMatches:
         monkeypatch.setattr(est, "view_scores", lambda pred: torch.tensor([next(scores), 0.0, 0.0, 0.0]))
         monkeypatch.setattr(est, "retrieve_points", lambda pred, k, roll=None: torch.arange(template.num_points))
         seen = []
-        real = est._estimate_crop
+        real = est._network
 
         def spy(crop, Kc, A, pred1=None, roll=None):
             assert pred1 is not None and roll is None                    # the first pass is not run twice
             seen.append(crop.copy())
             return real(crop, Kc, A, pred1, roll)
 
-        monkeypatch.setattr(est, "_estimate_crop", spy)
+        monkeypatch.setattr(est, "_network", spy)
         img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
         res = est.estimate(img, K)
         assert len(seen) == 2 and res.timings["hypotheses"] == 4
@@ -144,7 +188,7 @@ class TestInjectedMatches:
                                 rotation_candidates=n_cand)
             monkeypatch.setattr(est, "view_scores", lambda pred: fixed.clone())
             calls, sels = [], []
-            real, real_ret = est._estimate_crop, est.retrieve_points
+            real, real_ret = est._network, est.retrieve_points
 
             def spy(crop, Kc, A, pred1=None, roll=None, real=real):
                 calls.append(roll)
@@ -154,7 +198,7 @@ class TestInjectedMatches:
                 sels.append(real_ret(pred, k, roll))
                 return sels[-1]
 
-            monkeypatch.setattr(est, "_estimate_crop", spy)
+            monkeypatch.setattr(est, "_network", spy)
             monkeypatch.setattr(est, "retrieve_points", ret)
             est.estimate(img, K)
             assert calls == want_rolls
