@@ -497,18 +497,13 @@ class PoseEstimator:
             self._sub = (idx, obj, cache)
         return self._sub
 
-    def _estimate_crop(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None,
-                       roll: int | None = None) -> PoseResult:
-        """Network, PnP and refinement on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop
-        affine ``A``; ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template
-        roll only); the pose is that of the camera ``K_crop`` describes."""
-        return self._pose(*self._network(crop, Kc, A, pred1, roll))
-
     def _network(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None,
                  roll: int | None = None) -> tuple:
-        """The network part of :meth:`_estimate_crop`: the arguments of :meth:`_pose` (matches in crop pixels,
-        their 3D points, confidences and template indices, ``Kc``, ``A``, the timings so far and, for the 3D
-        refinement, the network's output)."""
+        """The network on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop affine ``A``;
+        ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template roll only):
+        the arguments of :meth:`_pose` (matches in crop pixels, their 3D points, confidences and template indices,
+        ``Kc``, ``A``, the timings so far and, for the 3D refinement, the network's output), whose pose is that of
+        the camera ``K_crop`` describes."""
         cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
