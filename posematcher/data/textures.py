@@ -7,7 +7,8 @@ images (:func:`evaluation_texture_paths`: the HOPE benchmark's query backgrounds
 benchmark generators; :data:`HELD_OUT_TEXTURE_SHA256` keeps those 4 out even where LIBERO is not installed).
 Procedural kinds: fractal value noise through a random palette, stripes, checkers, dots, a recoloured material image,
 and a noise-masked mix of two of them; on request, packaging-like prints (:func:`print_texture`) and texture-poor
-plain colours with a few marks (:func:`plain_texture`). Every generator takes a ``numpy.random.Generator`` so a seed fixes the result.
+plain colours with a few marks (:func:`plain_texture`). Every generator takes a ``numpy.random.Generator`` so a seed
+fixes the result.
 
 Example:
     >>> rng = np.random.default_rng(0)
@@ -29,7 +30,8 @@ import numpy as np
 __all__ = [
     "package_dir", "material_image_paths", "evaluation_texture_paths", "HELD_OUT_TEXTURE_SHA256",
     "load_material_images", "value_noise", "noise_texture", "stripes_texture",
-    "checker_texture", "dots_texture", "print_texture", "plain_texture", "material_texture", "procedural_texture", "TEXTURE_KINDS",
+    "checker_texture", "dots_texture", "print_texture", "plain_texture", "material_texture", "procedural_texture",
+    "TEXTURE_KINDS",
 ]
 
 TEXTURE_KINDS = ("noise", "stripes", "checker", "dots", "material", "mix")
