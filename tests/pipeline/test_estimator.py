@@ -47,17 +47,25 @@ def _object_and_pose(seed=0):
     return X, R, t
 
 
+def _posed_scene(model, template, seed=0, **config):
+    """The object of ``_object_and_pose(seed)`` in a black 320x240 image: ``(X, R, t, uv, bbox, est, image, Kc, A)``
+    with its projections ``uv``, their box, an estimator (64 px crop, no refinement, ``config``) and the crop's
+    intrinsics and affine."""
+    X, R, t = _object_and_pose(seed)
+    uv = (X @ R.T + t) @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    x0, y0 = uv.min(0)
+    bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
+    est = PoseEstimator(template, model=model, crop_size=64, refine="none", **config)
+    image = np.zeros((240, 320, 3), np.uint8)
+    _, Kc, A = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+    return X, R, t, uv, bbox, est, image, Kc, A
+
+
 class TestInjectedMatches:
     def test_estimate_recovers_the_pose_through_the_crop(self, model, template):
         """Exact matches in the zoomed crop: the crop's K is consistent, PnP recovers the image pose."""
-        X, R, t = _object_and_pose()
-        uv = (X @ R.T + t) @ K.T
-        uv = uv[:, :2] / uv[:, 2:]
-        x0, y0 = uv.min(0)
-        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
-        est = PoseEstimator(template, model=model, crop_size=64, refine="none")
-        image = np.zeros((240, 320, 3), np.uint8)
-        _, Kc, A = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+        X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template)
         kc = (X @ R.T + t) @ Kc.T
         est.model = _Planted(kc[:, :2] / kc[:, 2:], X)
         res = est.estimate(image, K, bbox)
@@ -74,15 +82,8 @@ class TestInjectedMatches:
 
         import posematcher.pose.estimator as E
 
-        X, R, t = _object_and_pose(5)
+        X, R, t, uv, bbox, est, image, Kc, _ = _posed_scene(model, template, 5, rotations=(0.0, 90.0, 180.0, 270.0))
         rng = np.random.default_rng(5)
-        uv = (X @ R.T + t) @ K.T
-        uv = uv[:, :2] / uv[:, 2:]
-        x0, y0 = uv.min(0)
-        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
-        est = PoseEstimator(template, model=model, crop_size=64, refine="none", rotations=(0.0, 90.0, 180.0, 270.0))
-        image = np.zeros((240, 320, 3), np.uint8)
-        _, Kc, _ = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
         kc = (X @ R.T + t) @ Kc.T
         kc = kc[:, :2] / kc[:, 2:] + rng.normal(0, 0.5, (len(X), 2))
         kc[:12] = rng.uniform(0, 64, (12, 2))                            # outliers: RANSAC has work to do
@@ -118,14 +119,7 @@ class TestInjectedMatches:
 
         from posematcher.data.geometry import apply_affine, compose_affine, inplane_rotation
 
-        X, R, t = _object_and_pose(3)
-        uv = (X @ R.T + t) @ K.T
-        uv = uv[:, :2] / uv[:, 2:]
-        x0, y0 = uv.min(0)
-        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
-        est = PoseEstimator(template, model=model, crop_size=64, refine="none", rotations=(0.0, 90.0, 180.0, 270.0))
-        image = np.zeros((240, 320, 3), np.uint8)
-        _, Kc, A = zoom_crop(image, K, bbox, 64, est.config.crop_pad)
+        X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template, 3, rotations=(0.0, 90.0, 180.0, 270.0))
         Ar, Rz, Kr = inplane_rotation(Kc, 90.0, (31.5, 31.5))
         Arot = compose_affine(Ar, A)
         corner = apply_affine(cv2.invertAffineTransform(Arot), [[8.0, 8.0]])[0]
