@@ -77,6 +77,11 @@ def _write_info(root: Path, info: dict) -> None:
     write_json(p, cur)
 
 
+def _check_fraction(name: str, v: object, hi: float, hi_text: str) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= hi:
+        raise ValueError(f"{name}: expected a fraction in [0, {hi_text}], got {v!r}")
+
+
 def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, views: int = 250,
                         inplane_jitter_deg: float = 10.0, size: tuple[int, int] = (640, 480),
                         K: np.ndarray | None = None, span_px: tuple[float, float] = (150.0, 400.0), seed: int = 0,
@@ -105,13 +110,9 @@ def render_training_set(objects: str | Sequence[ObjectRef], out: str | Path, *, 
                       stacklevel=2)
     if views < 2:
         raise ValueError(f"views: expected >= 2 views per object (the sampler needs pairs), got {views}")
-    if isinstance(print_textures, bool) or not isinstance(print_textures, (int, float)) \
-            or not 0.0 <= print_textures <= 1.0:
-        raise ValueError(f"print_textures: expected a fraction in [0, 1], got {print_textures!r}")
-    if isinstance(plain_textures, bool) or not isinstance(plain_textures, (int, float)) \
-            or not 0.0 <= plain_textures <= 1.0 - print_textures:
-        raise ValueError(f"plain_textures: expected a fraction in [0, 1 - print_textures = {1 - print_textures:g}], "
-                         f"got {plain_textures!r}")
+    _check_fraction("print_textures", print_textures, 1.0, "1")
+    _check_fraction("plain_textures", plain_textures, 1.0 - print_textures,
+                    f"1 - print_textures = {1 - print_textures:g}")
     W, H = int(size[0]), int(size[1])
     K = default_K(W, H) if K is None else check_K(K)
     out = Path(out)
