@@ -129,7 +129,7 @@ def main(argv=None) -> int:
             if len(pos1):
                 rows["first_pass"] = _recall(pred1, gm1, pos1, sub)
             scores = est.view_scores(pred1)
-            best = max(range(n_roll), key=lambda r: float(est._top_views(scores, cfg.retrieval_views, r)[0].sum()))
+            best = max(est.roll_scores(scores, cfg.retrieval_views), key=lambda c: c[0])[1]
             top = est._top_views(scores, cfg.retrieval_views, best)[1].numpy()
             acc["first_pass"]["roll_right"].append(float(aligned_view[top].any()))
             ang = pairwise_rotation_angles_deg(inst.R[None], view_R)[0]

@@ -396,9 +396,7 @@ class PoseEstimator:
             cands = []
             for j, h in enumerate(hyps):
                 first[j] = self._first_pass(h[1])
-                s = self.view_scores(first[j])
-                for r in ((None,) if n_roll == 1 else range(n_roll)):
-                    cands.append((float(self._top_views(s, k, r)[0].sum()), j, r))
+                cands += [(score, j, r) for score, r in self.roll_scores(self.view_scores(first[j]), k)]
             keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
             jobs = [(cands[i][1], cands[i][2]) for i in keep]
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
@@ -558,6 +556,13 @@ class PoseEstimator:
         :meth:`view_scores` (``roll``: among the views of that rotated copy of the template only)."""
         top = self._top_views(self.view_scores(pred), k, roll)[1]
         return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
+
+    def roll_scores(self, scores: torch.Tensor, k: int) -> list[tuple[float, int | None]]:
+        """``(score, roll)`` of each candidate of one query rotation: the summed :meth:`view_scores` ``scores`` of
+        the ``k`` best views of each roll of the template's rotated copies (one candidate, roll None, without
+        copies); the estimator sends the best of them on to the second pass."""
+        rolls = (None,) if self._n_rolls == 1 else range(self._n_rolls)
+        return [(float(self._top_views(scores, k, r)[0].sum()), r) for r in rolls]
 
     def _top_views(self, scores: torch.Tensor, k: int, roll: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(scores, template view indices)`` of the ``k`` best of :meth:`view_scores` ``scores``: among every

@@ -196,6 +196,9 @@ class TestInjectedMatches:
             monkeypatch.setattr(est, "retrieve_points", ret)
             est.estimate(img, K)
             assert calls == want_rolls
+            # each roll's candidate score: its two best views' summed score (roll 2: views 2 and 5)
+            assert est.roll_scores(fixed, 2) == [(pytest.approx(0.15), 0), (pytest.approx(0.7), 1),
+                                                  (pytest.approx(1.7), 2)]
             for roll, sel in zip(calls, sels):
                 views = set(tpl.view_idx[sel].tolist())
                 top2 = sorted(range(roll, 12, 3), key=lambda j: -float(fixed[j]))[:2]
