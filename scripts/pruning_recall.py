@@ -61,7 +61,8 @@ def main(argv=None) -> int:
     from posematcher.data.bop import BopDataset
     from posematcher.data.geometry import pairwise_rotation_angles_deg
     from posematcher.data.three_view import query_ground_truth
-    from posematcher.pose import PoseEstimator, ReferenceViews, Template, build_template, zoom_crop
+    from posematcher.pose import PoseEstimator, zoom_crop
+    from scripts._templates import cached_template
     from posematcher.pose.weights import inference_settings, load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -83,11 +84,7 @@ def main(argv=None) -> int:
     per_obj = {}
     tpl = est = None
     for oid in ref.obj_ids:
-        tp = Path(a.templates) / f"obj_{oid:06d}.safetensors" if a.templates else None
-        tpl = Template.load(tp) if tp is not None and tp.is_file() else None
-        if tpl is None or tpl.weights_id != wid or [float(r) for r in tpl.rotations] != rots:
-            tpl = build_template(ReferenceViews.from_bop(ref, oid, "train"), model=model, weights_id=wid,
-                                 rotations=rots)
+        tpl = cached_template(a.templates, ref, oid, model, wid, rots)
         est = PoseEstimator(tpl, model=model)
         cfg = est.config
         S, pad, n_roll = cfg.crop_size, cfg.crop_pad, len(tpl.rotations)
