@@ -52,16 +52,12 @@ def radial_residual(kp: np.ndarray, proj: np.ndarray, centre: np.ndarray) -> np.
     return ((np.asarray(kp, np.float64) - proj) * u).sum(1) / np.maximum(r, 1e-9)
 
 
-def _project(K, R, t, X):
-    x = (X @ R.T + t) @ K.T
-    return x[:, :2] / x[:, 2:]
-
-
 def main(argv=None) -> int:
     import cv2
     import torch
 
     from posematcher.data.bop import BopDataset
+    from posematcher.data.geometry import project
     from posematcher.eval.evaluate import EvalConfig, _box, _detection_source, _metrics_dataset
     from posematcher.eval.metrics import model_points_for_metrics
     from posematcher.ops import ModelIndex
@@ -99,8 +95,8 @@ def main(argv=None) -> int:
             R, t = inst.R, inst.t.reshape(3)
             inl = np.asarray(res.matches["inliers"], bool)
             X, kp = np.asarray(res.matches["pts3d"], float)[inl], np.asarray(res.matches["kpts2d"], float)[inl]
-            p = _project(inst.K, R, t, X)
-            c = _project(inst.K, R, t, X.mean(0, keepdims=True))[0]
+            p = project(X, R, t, inst.K)[0]
+            c = project(X.mean(0, keepdims=True), R, t, inst.K)[0][0]
             mask = test.read_mask(inst.scene_id, inst.im_id, inst.gt_idx).astype(np.uint8)
             edge = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
             pi = np.clip(np.round(p).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
@@ -126,7 +122,9 @@ def main(argv=None) -> int:
         bins.append({"edge_px": [lo, hi if np.isfinite(hi) else None], "matches": int(s.sum()),
                      "radial_px_median": round(float(np.median(rad[s])), 4) if s.any() else None,
                      "radial_px_mean": round(float(rad[s].mean()), 4) if s.any() else None})
-    out = {"bop": bop.name, "weights_id": wid, "queries": len(queries), "successes": len(ok),
+    cfg = est.config
+    out = {"bop": bop.name, "weights_id": wid, "rotations": list(cfg.rotations), "template_rotations": rots,
+           "crop_size": cfg.crop_size, "queries": len(queries), "successes": len(ok),
            "scale_median": round(float(np.median([q["scale"] for q in ok])), 5) if ok else None,
            "depth_rel_median": round(m, 5), "depth_rel_mean": round(float(np.mean([q["depth_rel"] for q in ok])), 5)
            if ok else None, "inlier_matches": int(len(edge)), "radial_by_edge_distance": bins,
