@@ -61,6 +61,7 @@ def main(argv=None) -> int:
     from posematcher.eval.evaluate import EvalConfig, _box, _detection_source, _metrics_dataset
     from posematcher.eval.metrics import model_points_for_metrics
     from posematcher.ops import ModelIndex
+    from posematcher.ops.cpu import cpu_model_name
     from posematcher.pose import PoseEstimator
     from scripts._templates import cached_template
     from posematcher.pose.weights import inference_settings, load_model
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
                      "radial_px_median": round(float(np.median(rad[s])), 4) if s.any() else None,
                      "radial_px_mean": round(float(rad[s].mean()), 4) if s.any() else None})
     cfg = est.config
-    out = {"bop": bop.name, "weights_id": wid, "rotations": list(cfg.rotations), "template_rotations": rots,
+    out = {"bop": bop.name, "cpu": cpu_model_name(), "threads": a.threads, "weights_id": wid, "rotations": list(cfg.rotations), "template_rotations": rots,
            "crop_size": cfg.crop_size, "queries": len(queries), "successes": len(ok),
            "scale_median": round(float(np.median([q["scale"] for q in ok])), 5) if ok else None,
            "depth_rel_median": round(m, 5), "depth_rel_mean": round(float(np.mean([q["depth_rel"] for q in ok])), 5)
