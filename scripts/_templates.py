@@ -1,18 +1,18 @@
-"""Shared by the diagnostic scripts: an object's template from a folder of ``posematcher evaluate`` templates when it
-was built with these weights and rolls, else built here."""
+"""Shared by the diagnostic scripts: an object's template as ``posematcher evaluate`` would use it."""
 from __future__ import annotations
 
 from pathlib import Path
 
 
-def cached_template(templates: str | Path | None, ref, obj_id: int, model, weights_id: str, rotations: list[float]):
-    """``templates/obj_<id>.safetensors`` when its weights id and rotations match, else a template built from the
-    reference split ``ref`` (a :class:`posematcher.data.bop.BopDataset`) with ``model``."""
-    from posematcher.pose import ReferenceViews, Template, build_template
+def cached_template(templates: str | Path | None, ref, obj_id: int, model, weights_id: str):
+    """``templates/obj_<id>.safetensors`` (an evaluate output's ``templates/``) when evaluate would reuse it for
+    ``model``'s weights and recorded template settings, else a template built the same way from the reference split
+    ``ref`` (a :class:`posematcher.data.bop.BopDataset`) and not written (:func:`posematcher.eval.evaluate.template_for`)."""
+    from posematcher.eval.evaluate import EvalConfig, template_for
+    from posematcher.pose import ReferenceViews
+    from posematcher.pose.weights import inference_settings
 
-    tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
-    tpl = Template.load(tp) if tp is not None and tp.is_file() else None
-    if tpl is None or tpl.weights_id != weights_id or [float(r) for r in tpl.rotations] != list(rotations):
-        tpl = build_template(ReferenceViews.from_bop(ref, obj_id, "train"), model=model, weights_id=weights_id,
-                             rotations=list(rotations))
-    return tpl
+    cfg = EvalConfig().resolved(model)
+    path = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
+    return template_for(ReferenceViews.from_bop(ref, obj_id, cfg.ref_split), path, cfg, model, weights_id,
+                        float(inference_settings(model)["template_crop_pad"]), save=False)

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     from posematcher.ops.cpu import cpu_model_name
     from posematcher.pose import PoseEstimator
     from scripts._templates import cached_template
-    from posematcher.pose.weights import inference_settings, load_model
+    from posematcher.pose.weights import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bop", required=True)
@@ -77,13 +77,12 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     bop = Path(a.bop)
     model, wid = load_model(a.weights)
-    rots = [float(r) for r in inference_settings(model)["template_rotations"]]
     test, ref, mds = BopDataset(bop, split="test"), BopDataset(bop, split="train"), _metrics_dataset(bop, "test")
     _, dets = _detection_source(bop, EvalConfig())
     sym = set(mds.symmetric_obj_ids)
     queries = []
     for oid in ref.obj_ids:
-        tpl = cached_template(a.templates, ref, oid, model, wid, rots)
+        tpl = cached_template(a.templates, ref, oid, model, wid)
         est = PoseEstimator(tpl, model=model)
         d = mds.diameter(oid)
         index = ModelIndex(model_points_for_metrics(mds.load_model(oid).vertices))
@@ -124,7 +123,8 @@ def main(argv=None) -> int:
                      "radial_px_median": round(float(np.median(rad[s])), 4) if s.any() else None,
                      "radial_px_mean": round(float(rad[s].mean()), 4) if s.any() else None})
     cfg = est.config
-    out = {"bop": bop.name, "cpu": cpu_model_name(), "threads": a.threads, "weights_id": wid, "rotations": list(cfg.rotations), "template_rotations": rots,
+    out = {"bop": bop.name, "cpu": cpu_model_name(), "threads": a.threads, "weights_id": wid,
+           "rotations": list(cfg.rotations), "template_rotations": [float(r) for r in tpl.rotations],
            "crop_size": cfg.crop_size, "queries": len(queries), "successes": len(ok),
            "scale_median": round(float(np.median([q["scale"] for q in ok])), 5) if ok else None,
            "depth_rel_median": round(m, 5), "depth_rel_mean": round(float(np.mean([q["depth_rel"] for q in ok])), 5)

@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     from posematcher.data.three_view import query_ground_truth
     from posematcher.pose import PoseEstimator, zoom_crop
     from scripts._templates import cached_template
-    from posematcher.pose.weights import inference_settings, load_model
+    from posematcher.pose.weights import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bop", required=True)
@@ -76,7 +76,6 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     model, wid = load_model(a.weights)
-    rots = [float(r) for r in inference_settings(model)["template_rotations"]]
     test, ref = BopDataset(a.bop, split="test"), BopDataset(a.bop, split="train")
     names = ("whole", "first_pass", "second_pass")
     acc: dict[str, dict[str, list]] = {n: {"kept": [], "found": []} for n in names}
@@ -84,7 +83,7 @@ def main(argv=None) -> int:
     per_obj = {}
     tpl = est = None
     for oid in ref.obj_ids:
-        tpl = cached_template(a.templates, ref, oid, model, wid, rots)
+        tpl = cached_template(a.templates, ref, oid, model, wid)
         est = PoseEstimator(tpl, model=model)
         cfg = est.config
         S, pad, n_roll = cfg.crop_size, cfg.crop_pad, len(tpl.rotations)
@@ -163,7 +162,7 @@ def main(argv=None) -> int:
 
     cfg = est.config
     out = {"bop": str(Path(a.bop).name), "weights_id": wid, "crop_size": cfg.crop_size,
-           "template_points": int(tpl.num_points), "template_rotations": rots,
+           "template_points": int(tpl.num_points), "template_rotations": [float(r) for r in tpl.rotations],
            "first_pass_points": cfg.first_pass_points, "retrieval_views": cfg.retrieval_views,
            "prune_keep": list(model.config.transformer.prune_keep), "threshold": model.config.coarse.threshold,
            "matchable": "aligned copies (roll within half a step of the query's)",

@@ -280,6 +280,33 @@ def _template_ok(tpl, want: dict) -> bool:
     return all(k in m and m[k] == v for k, v in want.items())
 
 
+def template_for(views, path: str | Path | None, cfg: EvalConfig, model, wid: str | None, crop_pad: float, *,
+                 save: bool = True, progress: bool = False):
+    """The template of ``views`` that ``evaluate`` uses: the file ``path`` when it loads and was built from the same
+    views, weights and template settings (:func:`_template_key`, the same backbone), else one built here with
+    ``cfg``'s settings (written to ``path`` when ``save``).  ``cfg``: resolved (:meth:`EvalConfig.resolved`);
+    ``crop_pad``: the weights' ``template_crop_pad``; ``path`` None: always built."""
+    from ..pose import Template, build_template
+
+    want = _template_key(views, cfg, wid, crop_pad)
+    tpl = None
+    if path is not None and Path(path).is_file():
+        try:
+            tpl = Template.load(path)
+        except ValueError:
+            tpl = None
+        if tpl is not None and not (_template_ok(tpl, want) and tpl.model_config.backbone == model.config.backbone):
+            tpl = None
+    if tpl is None:
+        tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
+                             sampling=cfg.sampling, view_percent=cfg.template_percent,
+                             crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
+                             rotations=cfg.template_rotations, progress=progress)
+        if save and path is not None:
+            tpl.save(path)
+    return tpl
+
+
 def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
              log: Callable[[str], None] | None = None, on_query: Callable[[dict], None] | None = None) -> dict:
     """Runs the evaluation (module docstring) and returns the ``summary.json`` dict.  ``on_query(record)`` is
@@ -289,7 +316,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
 
     from ..data.bop import BopDataset
     from ..ops import ModelIndex
-    from ..pose import PoseEstimator, ReferenceViews, SiftEstimator, Template, build_template
+    from ..pose import PoseEstimator, ReferenceViews, SiftEstimator
     from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
     from ..pose.weights import load_model
     from . import report
@@ -370,24 +397,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 est = SiftEstimator(views, progress=progress and len(views) > 50, **kw)
                 n_pts = est.num_points
             else:
-                want = _template_key(views, cfg, wid, crop_pad)
-                tp = tdir / f"obj_{oid:06d}.safetensors"
-                tpl = None
-                if tp.is_file():
-                    try:
-                        tpl = Template.load(tp)
-                    except ValueError:
-                        tpl = None
-                    if tpl is not None and not (_template_ok(tpl, want)
-                                                and tpl.model_config.backbone == model.config.backbone):
-                        tpl = None
-                if tpl is None:
-                    tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
-                                         sampling=cfg.sampling, view_percent=cfg.template_percent,
-                                         crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
-                                         rotations=cfg.template_rotations,
-                                         progress=progress)
-                    tpl.save(tp)
+                tpl = template_for(views, tdir / f"obj_{oid:06d}.safetensors", cfg, model, wid, crop_pad,
+                                   progress=progress)
                 ecfg = {**{k: getattr(cfg, k) for k in WEIGHTS_SETTINGS}, "seed": cfg.seed,
                         "precision": cfg.precision}
                 if cfg.reproj_px is not None:

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from posematcher import cli
 from posematcher.eval import EvalConfig, evaluate, validate_summary
@@ -124,6 +125,26 @@ class TestPoseMatcher:
         assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64 and k["rotations"] == [0.0]
         rot = _template_key(views, dataclasses.replace(cfg, template_rotations=(0.0, 90.0)), "sha256:abc", 1.2)
         assert rot["rotations"] == [0.0, 90.0]
+
+    def test_template_for_reuses_only_a_matching_file(self, tiny_bop, tiny_weights, tmp_path):
+        """template_for (evaluate's and the diagnostic scripts' one way to get a template): a file built with the
+        same views, weights and settings is loaded as is; another point budget rebuilds, written only with save."""
+        from posematcher.eval.evaluate import template_for
+        from posematcher.pose import ReferenceViews
+        from posematcher.pose.weights import load_model
+
+        model, wid = load_model(str(tiny_weights))
+        views = ReferenceViews.from_bop(tiny_bop, 1, "train")
+        cfg = EvalConfig(template_points=128, template_crop=64).resolved(model)
+        path = tmp_path / "obj_000001.safetensors"
+        built = template_for(views, path, cfg, model, wid, 1.2)
+        assert path.is_file() and built.num_points == 128 and built.weights_id == wid
+        mtime = path.stat().st_mtime_ns
+        again = template_for(views, path, cfg, model, wid, 1.2)
+        assert path.stat().st_mtime_ns == mtime and torch.equal(again.feat_c, built.feat_c)
+        other = template_for(views, path, dataclasses.replace(cfg, template_points=64), model, wid, 1.2, save=False)
+        assert other.num_points == 64 and path.stat().st_mtime_ns == mtime      # rebuilt, the file left alone
+        assert template_for(views, None, cfg, model, wid, 1.2).num_points == 128
 
     @pytest.mark.parametrize("rot", [90.0, (), (0.0, 360.0), (0.0, float("inf")), ("a",)])
     def test_bad_template_rotations(self, rot):
