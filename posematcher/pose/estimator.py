@@ -56,7 +56,7 @@ REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
 WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
-                    "first_pass_layers", "corr_window", "corr_temperature")
+                    "first_pass_layers", "corr_window", "corr_temperature", "depth_scale")
 # EstimatorConfig fields the weights do not record that `evaluate` and the CLI also expose (None there = this
 # class's default).
 ESTIMATOR_SETTINGS = ("robust_px", "subcell_temperature", "merge_deg")
@@ -75,7 +75,8 @@ class PoseResult:
             ``inliers [K]`` bool, ``template_idx [K]`` (-1 where not a template point, e.g. SIFT).
         timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``).
         reason: None on success, else why there is no pose.
-        R_init, t_init: the pose before 3D refinement (equal to ``R, t`` when refinement is off).
+        R_init, t_init: the pose before 3D refinement and the ``depth_scale`` correction (equal to ``R, t`` when
+            both are off).
         rotation_deg: the in-plane rotation hypothesis that gave the pose (degrees; 0 with one hypothesis).
     """
     R: np.ndarray | None
@@ -158,6 +159,10 @@ class EstimatorConfig:
             (:func:`~posematcher.model.correlation_refine`; no trained fine matcher needed).  Not with
             ``refine="2d"``.
         corr_temperature: the softmax temperature of ``corr_window`` (> 0).
+        depth_scale: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
+            weights' systematic depth bias, chosen on validation objects and recorded with the weights.  Scaling
+            ``t`` moves the object along the rays through it: its projected centre stays, its image size changes
+            by ``1 / depth_scale``.  ``R_init, t_init`` keep the uncorrected pose.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -179,6 +184,7 @@ class EstimatorConfig:
     first_pass_layers: int = 0
     corr_window: int = 0
     corr_temperature: float = 0.1
+    depth_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -226,6 +232,9 @@ class EstimatorConfig:
         if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
                 and 0 < self.corr_temperature < float("inf")):
             raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
+        d = self.depth_scale
+        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (math.isfinite(d) and d > 0):
+            raise ValueError(f"depth_scale: expected a finite number > 0 (1: off), got {d!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -427,6 +436,9 @@ class PoseEstimator:
             t0 = time.perf_counter()
             best = self._merge(best, results[order[1]], K, float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
             tm["pnp"] = tm.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
+        if best.ok and cfg.depth_scale != 1.0:
+            # the depth calibration of the weights; R_init, t_init stay the pose before it
+            best = dataclasses.replace(best, t=np.asarray(best.t, np.float64) * float(cfg.depth_scale))
         best.timings.clear()
         best.timings.update(tm)
         best.timings["hypotheses"] = float(len(cfg.rotations))

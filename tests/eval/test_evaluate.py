@@ -176,6 +176,22 @@ class TestPoseMatcher:
         q = (tmp_path / "queries.csv").read_text().splitlines()
         assert int(q[1].split(",")[q[0].split(",").index("n_matches")]) > 0
 
+    def test_depth_scale_reaches_the_estimator(self, tiny_bop, tiny_weights, tmp_path, monkeypatch):
+        """--depth-scale: recorded in run.json and in the config of the estimator that runs the queries."""
+        from posematcher.pose.estimator import PoseEstimator
+
+        seen = []
+        real = PoseEstimator.estimate
+        monkeypatch.setattr(PoseEstimator, "estimate", lambda self, *a, **k: seen.append(self.config.depth_scale)
+                            or real(self, *a, **k))
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
+                         template_points=128, crop_size=64, template_crop=64, depth_scale=0.5)
+        evaluate(tiny_bop, tmp_path, cfg, progress=False)
+        assert json.loads((tmp_path / "run.json").read_text())["config"]["depth_scale"] == 0.5
+        assert seen == [0.5, 0.5]
+        evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, depth_scale=None), progress=False)
+        assert seen[2:] == [1.0, 1.0]           # None: the weights' setting (these record none: 1, off)
+
     def test_architecture_flags_need_matching_weights(self, tiny_bop, tiny_weights, tmp_path):
         for kw in ({"grayscale": True}, {"layer": "onepose"}):
             with pytest.raises(ValueError, match="trained that way"):
@@ -190,6 +206,7 @@ class TestErrors:
                                            (["--prune", "120"], "prune"),
                                            (["--match-threshold", "1.5"], "match_threshold"),
                                            (["--retrieval-views", "-1"], "retrieval_views"),
+                                           (["--depth-scale", "0"], "depth_scale"),
                                            (["--detections", "missing.json"], "missing")])
     def test_one_line_exit_2(self, tiny_bop, tmp_path, capsys, extra, msg):
         rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(tmp_path),
