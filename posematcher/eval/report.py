@@ -105,7 +105,8 @@ _Q_COLS = ("scene_id", "im_id", "obj_id", "score", "n_matches", "n_inliers", "er
 
 
 def write_queries_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> Path:
-    """One row per query: its errors (NaN without a pose; ``*_init`` before the 3D refinement), time, reason."""
+    """One row per query: its errors (NaN without a pose; ``*_init`` before the 3D refinement and the depth
+    calibration, ``PoseResult.R_init, t_init``), time, reason."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(_Q_COLS)
@@ -149,7 +150,7 @@ def write_curves(path: Path, records, diameters) -> dict:
 def plot_curves(out: Path, curves: Mapping[str, Mapping[str, np.ndarray]], names: Mapping[str, str],
                 method: str) -> list[Path]:
     """``accuracy_curves.png``: translation accuracy vs threshold per object (solid = final, dashed = before the
-    3D refinement: the paper's refinement figure) and ADD(-S) accuracy vs threshold."""
+    3D refinement and the depth calibration: the paper's refinement figure) and ADD(-S) accuracy vs threshold."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -165,7 +166,7 @@ def plot_curves(out: Path, curves: Mapping[str, Mapping[str, np.ndarray]], names
         axes[0].plot(TRANS_THRESHOLDS_MM, 100 * c["trans"], "-", color=col, lw=1.5, label=lab)
         axes[1].plot(ADD_THRESHOLDS, 100 * c["add"], "-", color=col, lw=1.5, label=lab)
     axes[0].set(xlabel="translation error threshold (mm)", ylabel="accuracy (%)", ylim=(-2, 102),
-                title=f"{method}: translation accuracy (dashed: before 3D refinement)")
+                title=f"{method}: translation accuracy (dashed: before refinement)")
     axes[1].set(xlabel="ADD(-S) threshold (fraction of the diameter)", ylabel="accuracy (%)", ylim=(-2, 102),
                 title=f"{method}: ADD(-S) accuracy")
     for ax in axes:
