@@ -199,7 +199,8 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
         out.append({"path": "kernel" if use else "torch", "weights_id": wid, "threads": threads,
                     "points": tpl.num_points, "template_rotations": rots, "first_pass_points": c.first_pass_points, "crop_size": c.crop_size,
                     "rotations": list(c.rotations), "rotation_candidates": c.rotation_candidates,
-                    "retrieval_views": c.retrieval_views, "settings_changed": settings, "queries": len(rows),
+                    "retrieval_views": c.retrieval_views, "depth_calibration": c.depth_calibration,
+                    "settings_changed": settings, "queries": len(rows),
                     "median_ms": med})
     return out
 

@@ -349,7 +349,7 @@ def _estimator_flags(p) -> None:
                         "(default: the weights' setting)")
     p.add_argument("--corr-temperature", type=float, default=None, metavar="T",
                    help="softmax temperature of --corr-window (default: the weights' setting)")
-    p.add_argument("--depth-scale", type=float, default=None, metavar="S",
+    p.add_argument("--depth-calibration", type=float, default=None, metavar="S",
                    help="the final pose's translation multiplied by S, the weights' depth calibration (1: off; "
                         "default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
@@ -504,7 +504,7 @@ def _run_evaluate(args) -> int:
                      rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
                      first_pass_layers=args.first_pass_layers,
                      corr_window=args.corr_window, corr_temperature=args.corr_temperature,
-                     depth_scale=args.depth_scale, refine=args.refine,
+                     depth_calibration=args.depth_calibration, refine=args.refine,
                      grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz,
                      **{k: getattr(args, k) for k in ESTIMATOR_SETTINGS},

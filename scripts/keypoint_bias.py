@@ -14,7 +14,9 @@ PnP pose too far.  Over the successful queries (ADD(-S) < 0.1 d), the radial res
 mask.  ``depth_rescaled``: the success rate if every pose's translation were scaled by ``1 - m``, ``m`` the
 successes' median signed relative depth error: an upper bound on what removing this bias could give (measured on
 the same queries, so optimistic).  Templates are read from ``--templates`` (an evaluate output's ``templates/``)
-when their weights and rolls match, else built.
+when their weights and rolls match, else built.  The estimator runs with ``depth_calibration`` 1 whatever the
+weights record (the bias is measured on the uncorrected poses); ``scripts/depth_calibration_sweep.py`` chooses
+the calibration itself.
 """
 from __future__ import annotations
 
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     queries = []
     for oid in ref.obj_ids:
         tpl = cached_template(a.templates, ref, oid, model, wid)
-        est = PoseEstimator(tpl, model=model)
+        est = PoseEstimator(tpl, model=model, depth_calibration=1.0)   # the raw PnP poses: the bias measured here
         d = mds.diameter(oid)
         index = ModelIndex(model_points_for_metrics(mds.load_model(oid).vertices))
         for inst in [i for i in test.instances() if i.obj_id == oid][: a.max_queries]:
@@ -125,7 +127,8 @@ def main(argv=None) -> int:
     cfg = est.config
     out = {"bop": bop.name, "cpu": cpu_model_name(), "threads": a.threads, "weights_id": wid,
            "rotations": list(cfg.rotations), "template_rotations": [float(r) for r in tpl.rotations],
-           "crop_size": cfg.crop_size, "queries": len(queries), "successes": len(ok),
+           "crop_size": cfg.crop_size, "depth_calibration": cfg.depth_calibration, "queries": len(queries),
+           "successes": len(ok),
            "scale_median": round(float(np.median([q["scale"] for q in ok])), 5) if ok else None,
            "depth_rel_median": round(m, 5), "depth_rel_mean": round(float(np.mean([q["depth_rel"] for q in ok])), 5)
            if ok else None, "inlier_matches": int(len(edge)), "radial_by_edge_distance": bins,

@@ -6,7 +6,7 @@
         --match-threshold 0.05
 
 Keys: those of posematcher.pose.weights.INFERENCE_DEFAULTS (crop_size, crop_pad, refine, retrieval_views, rotation_candidates,
-rotations, first_pass_points, first_pass_layers, corr_window, corr_temperature, depth_scale, template_crop, template_crop_pad, template_points,
+rotations, first_pass_points, first_pass_layers, corr_window, corr_temperature, depth_calibration, template_crop, template_crop_pad, template_points,
 template_rotations).
 """
 from __future__ import annotations

@@ -70,7 +70,7 @@ class EvalConfig:
     first_pass_layers: int | None = None         # IO-Layers of the first pass (EstimatorConfig; 0 = all)
     corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
     corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
-    depth_scale: float | None = None             # the final translation's calibration factor (EstimatorConfig; 1 = off)
+    depth_calibration: float | None = None       # the final translation times this (EstimatorConfig; 1 = off)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None

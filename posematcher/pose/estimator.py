@@ -8,6 +8,8 @@ Pipeline of :meth:`PoseEstimator.estimate` (timings of each stage in ``PoseResul
    (fine-refined when the model has the 2D fine matcher and ``refine`` is ``"2d"``).
 3. ``pnp``: EPnP RANSAC + Levenberg-Marquardt on the 2D-3D matches (:func:`~posematcher.pose.solve_pnp`).
 4. ``refine``: 3D refinement (:meth:`PoseMatcher.refine`, centroid offset + zoom) of the PnP pose.
+5. The translation of the chosen pose times ``depth_calibration`` (the weights' calibration of their depth bias;
+   1 = off).
 
 With several in-plane ``rotations`` (hypotheses of the query's roll relative to the reference views), stages 2-4
 run once per hypothesis on the crop rotated about its centre -- the view of the camera rolled about its optical
@@ -56,7 +58,7 @@ REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
 WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
-                    "first_pass_layers", "corr_window", "corr_temperature", "depth_scale")
+                    "first_pass_layers", "corr_window", "corr_temperature", "depth_calibration")
 # EstimatorConfig fields the weights do not record that `evaluate` and the CLI also expose (None there = this
 # class's default).
 ESTIMATOR_SETTINGS = ("robust_px", "subcell_temperature", "merge_deg")
@@ -75,7 +77,7 @@ class PoseResult:
             ``inliers [K]`` bool, ``template_idx [K]`` (-1 where not a template point, e.g. SIFT).
         timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``).
         reason: None on success, else why there is no pose.
-        R_init, t_init: the pose before 3D refinement and the ``depth_scale`` correction (equal to ``R, t`` when
+        R_init, t_init: the pose before 3D refinement and the ``depth_calibration`` correction (equal to ``R, t`` when
             both are off).
         rotation_deg: the in-plane rotation hypothesis that gave the pose (degrees; 0 with one hypothesis).
     """
@@ -159,10 +161,10 @@ class EstimatorConfig:
             (:func:`~posematcher.model.correlation_refine`; no trained fine matcher needed).  Not with
             ``refine="2d"``.
         corr_temperature: the softmax temperature of ``corr_window`` (> 0).
-        depth_scale: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
+        depth_calibration: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
             weights' systematic depth bias, chosen on validation objects and recorded with the weights.  Scaling
             ``t`` moves the object along the rays through it: its projected centre stays, its image size changes
-            by ``1 / depth_scale``.  ``R_init, t_init`` keep the uncorrected pose.
+            by ``1 / depth_calibration``.  ``R_init, t_init`` keep the uncorrected pose.
     """
     crop_size: int = 256
     crop_pad: float = 1.5
@@ -184,7 +186,7 @@ class EstimatorConfig:
     first_pass_layers: int = 0
     corr_window: int = 0
     corr_temperature: float = 0.1
-    depth_scale: float = 1.0
+    depth_calibration: float = 1.0
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -232,9 +234,9 @@ class EstimatorConfig:
         if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
                 and 0 < self.corr_temperature < float("inf")):
             raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
-        d = self.depth_scale
+        d = self.depth_calibration
         if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (math.isfinite(d) and d > 0):
-            raise ValueError(f"depth_scale: expected a finite number > 0 (1: off), got {d!r}")
+            raise ValueError(f"depth_calibration: expected a finite number > 0 (1: off), got {d!r}")
 
     @classmethod
     def for_model(cls, model=None, **changes) -> "EstimatorConfig":
@@ -436,9 +438,7 @@ class PoseEstimator:
             t0 = time.perf_counter()
             best = self._merge(best, results[order[1]], K, float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
             tm["pnp"] = tm.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
-        if best.ok and cfg.depth_scale != 1.0:
-            # the depth calibration of the weights; R_init, t_init stay the pose before it
-            best = dataclasses.replace(best, t=np.asarray(best.t, np.float64) * float(cfg.depth_scale))
+        best = self._calibrated(best)
         best.timings.clear()
         best.timings.update(tm)
         best.timings["hypotheses"] = float(len(cfg.rotations))
@@ -622,7 +622,8 @@ class PoseEstimator:
 
     def pose_from_matches(self, kpts2d_crop, pts3d, conf, K_crop, A=None, template_idx=None) -> PoseResult:
         """The PnP + result stage on given 2D-3D matches (crop pixels, ``K_crop``; ``A`` maps image pixels to
-        the crop, identity by default): what :meth:`estimate` runs after the network (without 3D refinement)."""
+        the crop, identity by default): what :meth:`estimate` runs after the network for one candidate (without
+        3D refinement), the depth calibration included."""
         kp = np.asarray(kpts2d_crop, np.float64).reshape(-1, 2)
         X = np.asarray(pts3d, np.float64).reshape(-1, 3)
         c = np.asarray(conf, np.float64).reshape(-1)
@@ -632,9 +633,17 @@ class PoseEstimator:
         tidx = np.full(len(kp), -1, np.int64) if template_idx is None else np.asarray(template_idx, np.int64)
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        res = self._pose(kp, X, c, check_K(K_crop, "K_crop"), A, tidx, tm, None)
+        res = self._calibrated(self._pose(kp, X, c, check_K(K_crop, "K_crop"), A, tidx, tm, None))
         res.timings["total"] = (time.perf_counter() - t0) * 1e3
         return res
+
+    def _calibrated(self, res: PoseResult) -> PoseResult:
+        """``res`` with its translation times ``depth_calibration`` (the weights' depth calibration, the last
+        step of a pose); ``R_init, t_init`` stay the pose before it."""
+        s = float(self.config.depth_calibration)
+        if not res.ok or s == 1.0:
+            return res
+        return dataclasses.replace(res, t=np.asarray(res.t, np.float64) * s)
 
     def _pose(self, kp, pts, conf, Kc, A, tidx, tm, pred) -> PoseResult:
         cfg = self.config

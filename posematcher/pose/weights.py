@@ -56,7 +56,7 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "first_pass_layers": 0,      # EstimatorConfig.first_pass_layers (0 = the whole network)
     "corr_window": 0,            # EstimatorConfig.corr_window (0 = PnP on the coarse cell centres)
     "corr_temperature": 0.1,     # EstimatorConfig.corr_temperature
-    "depth_scale": 1.0,          # EstimatorConfig.depth_scale (1 = no depth calibration)
+    "depth_calibration": 1.0,          # EstimatorConfig.depth_calibration (1 = no depth calibration)
     "template_crop": 256,        # reference crop side (build_template's crop_size)
     "template_crop_pad": 1.2,    # build_template's crop_pad
     "template_points": 16384,    # build_template's max_points

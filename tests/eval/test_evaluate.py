@@ -176,21 +176,26 @@ class TestPoseMatcher:
         q = (tmp_path / "queries.csv").read_text().splitlines()
         assert int(q[1].split(",")[q[0].split(",").index("n_matches")]) > 0
 
-    def test_depth_scale_reaches_the_estimator(self, tiny_bop, tiny_weights, tmp_path, monkeypatch):
-        """--depth-scale: recorded in run.json and in the config of the estimator that runs the queries."""
+    def test_depth_calibration_reaches_the_estimator(self, tiny_bop, tiny_weights, tmp_path, monkeypatch):
+        """--depth-calibration: in the config of the estimator that runs the queries and in run.json; None takes
+        the weights' recorded value (1 where they record none)."""
+        from posematcher.pose import weights as W
         from posematcher.pose.estimator import PoseEstimator
 
         seen = []
         real = PoseEstimator.estimate
-        monkeypatch.setattr(PoseEstimator, "estimate", lambda self, *a, **k: seen.append(self.config.depth_scale)
+        monkeypatch.setattr(PoseEstimator, "estimate", lambda self, *a, **k: seen.append(self.config.depth_calibration)
                             or real(self, *a, **k))
-        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
-                         template_points=128, crop_size=64, template_crop=64, depth_scale=0.5)
-        evaluate(tiny_bop, tmp_path, cfg, progress=False)
-        assert json.loads((tmp_path / "run.json").read_text())["config"]["depth_scale"] == 0.5
-        assert seen == [0.5, 0.5]
-        evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, depth_scale=None), progress=False)
-        assert seen[2:] == [1.0, 1.0]           # None: the weights' setting (these record none: 1, off)
+        recorded = W.record_inference_settings(tiny_weights, tmp_path / "cal.safetensors", {"depth_calibration": 0.8})
+        base = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
+                          template_points=128, crop_size=64, template_crop=64)
+        for cfg, want in ((dataclasses.replace(base, depth_calibration=0.5), 0.5), (base, 1.0),
+                          (dataclasses.replace(base, weights=str(recorded)), 0.8),
+                          (dataclasses.replace(base, weights=str(recorded), depth_calibration=1.0), 1.0)):
+            seen.clear()
+            evaluate(tiny_bop, tmp_path / "out", cfg, progress=False)
+            assert seen == [want, want]
+            assert json.loads((tmp_path / "out" / "run.json").read_text())["config"]["depth_calibration"] == want
 
     def test_architecture_flags_need_matching_weights(self, tiny_bop, tiny_weights, tmp_path):
         for kw in ({"grayscale": True}, {"layer": "onepose"}):
@@ -206,7 +211,7 @@ class TestErrors:
                                            (["--prune", "120"], "prune"),
                                            (["--match-threshold", "1.5"], "match_threshold"),
                                            (["--retrieval-views", "-1"], "retrieval_views"),
-                                           (["--depth-scale", "0"], "depth_scale"),
+                                           (["--depth-calibration", "0"], "depth_calibration"),
                                            (["--detections", "missing.json"], "missing")])
     def test_one_line_exit_2(self, tiny_bop, tmp_path, capsys, extra, msg):
         rc = cli.main(["evaluate", "--bop", str(tiny_bop), "--method", "sift", "--out", str(tmp_path),

@@ -75,23 +75,38 @@ class TestInjectedMatches:
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # matches are reported in image pixels
         assert set(res.timings) >= {"crop", "model", "pnp", "refine", "total"}
 
-    def test_depth_scale_scales_the_final_translation(self, model, template):
-        """depth_scale: the final t times the factor (R unchanged); R_init, t_init keep PnP's pose."""
+    def test_depth_calibration_scales_the_final_translation(self, model, template):
+        """depth_calibration: the final t times the factor (R unchanged); R_init, t_init keep PnP's pose."""
         X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template)
         kc = (X @ R.T + t) @ Kc.T
         planted = _Planted(kc[:, :2] / kc[:, 2:], X)
         est.model = planted
         ref = est.estimate(image, K, bbox)
-        scaled = PoseEstimator(template, model=model, crop_size=64, refine="none", depth_scale=0.99)
+        scaled = PoseEstimator(template, model=model, crop_size=64, refine="none", depth_calibration=0.99)
         scaled.model = planted
         res = scaled.estimate(image, K, bbox)
         assert res.ok and np.array_equal(res.R, ref.R)
         np.testing.assert_allclose(res.t, 0.99 * ref.t, rtol=1e-12)
         assert np.array_equal(res.t_init, ref.t) and np.array_equal(res.R_init, ref.R_init)
-        # the object's projected centre stays where it was; only its depth changes
-        c, c_ref = K @ res.t, K @ ref.t
-        np.testing.assert_allclose(c[:2] / c[2], c_ref[:2] / c_ref[2], atol=1e-9)
         assert ref.t_init is not None and np.array_equal(ref.t, ref.t_init)       # the default: 1, off
+        # pose_from_matches, the same stage on given matches, applies it too
+        kp = kc[:, :2] / kc[:, 2:]
+        np.testing.assert_allclose(scaled.pose_from_matches(kp, X, np.ones(len(X)), Kc).t,
+                                   0.99 * est.pose_from_matches(kp, X, np.ones(len(X)), Kc).t, rtol=1e-12)
+
+    def test_depth_calibration_is_applied_once(self, model, template):
+        """Several query rotations (each a candidate, the two best merged when they agree): the chosen pose is
+        scaled once, at the end."""
+        poses = []
+        for cal in (1.0, 0.9):
+            X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template, rotations=(0.0, 5.0, 180.0),
+                                                                 depth_calibration=cal)
+            kc = (X @ R.T + t) @ Kc.T
+            est.model = _Planted(kc[:, :2] / kc[:, 2:], X)
+            poses.append(est.estimate(image, K, bbox))
+        ref, res = poses
+        assert ref.ok and res.ok and res.rotation_deg == ref.rotation_deg and np.array_equal(res.R, ref.R)
+        np.testing.assert_allclose(res.t, 0.9 * ref.t, rtol=1e-12)
 
     def test_candidates_pnp_in_parallel_gives_the_sequential_result(self, model, template, monkeypatch):
         """Several candidates: their PnPs run side by side on the torch threads, each in its own thread, and the
@@ -645,8 +660,9 @@ class TestInputs:
                                     {"corr_temperature": "0.1"}, {"subcell_temperature": -0.1},
                                     {"subcell_temperature": True}, {"robust_px": -1.0}, {"merge_deg": -1.0},
                                     {"merge_trans": True}, {"merge_deg": float("inf")}, {"robust_px": "4"},
-                                    {"depth_scale": 0.0}, {"depth_scale": -1.0}, {"depth_scale": float("nan")},
-                                    {"depth_scale": True}, {"depth_scale": "0.99"}])
+                                    {"depth_calibration": 0.0}, {"depth_calibration": -1.0},
+                                    {"depth_calibration": float("nan")},
+                                    {"depth_calibration": True}, {"depth_calibration": "0.99"}])
     def test_bad_config(self, kw):
         with pytest.raises(ValueError):
             EstimatorConfig(**kw)
@@ -709,13 +725,14 @@ class TestWeights:
         templates stay valid; any change of a tensor changes it; a file that is not safetensors is a ValueError."""
         p = tmp_path / "w.safetensors"
         model.save_weights(p)
-        q = W.record_inference_settings(p, tmp_path / "w2.safetensors", {"retrieval_views": 3, "depth_scale": 0.995},
-                                        match_threshold=0.3)
+        q = W.record_inference_settings(p, tmp_path / "w2.safetensors",
+                                        {"retrieval_views": 3, "depth_calibration": 0.995}, match_threshold=0.3)
         assert p.read_bytes() != q.read_bytes() and W.weights_id(q) == W.weights_id(p)
         tpl = build_template(plane_views(2), weights=p, max_points=50, crop_size=64)
         est = PoseEstimator(tpl, weights=q, crop_size=64)
         assert est.config.retrieval_views == 3 and est.model.config.coarse.threshold == 0.3
-        assert est.config.depth_scale == 0.995 and PoseEstimator(tpl, weights=p, crop_size=64).config.depth_scale == 1
+        assert est.config.depth_calibration == 0.995
+        assert PoseEstimator(tpl, weights=p, crop_size=64).config.depth_calibration == 1
         other = tiny_pose_model()
         with torch.no_grad():
             next(other.parameters()).add_(1e-3)

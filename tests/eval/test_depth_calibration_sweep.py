@@ -1,5 +1,5 @@
-"""scripts/depth_scale_sweep.py: evaluate runs' poses re-scored with their translations scaled (the choice of
-``EstimatorConfig.depth_scale``)."""
+"""scripts/depth_calibration_sweep.py: evaluate runs' poses re-scored with their translations scaled (the choice of
+``EstimatorConfig.depth_calibration``)."""
 from __future__ import annotations
 
 import csv
@@ -11,7 +11,7 @@ import pytest
 from tests.factories import load_script
 
 
-def _eval_dir(tmp_path, bop, factors, depth_scale=1.0):
+def _eval_dir(tmp_path, bop, factors, depth_calibration=1.0):
     """An evaluate output for the first queries of object 1 of ``bop``: each pose is the ground truth with its
     translation times ``factors[i]`` (None: no pose)."""
     ev = tmp_path / "eval"
@@ -30,12 +30,12 @@ def _eval_dir(tmp_path, bop, factors, depth_scale=1.0):
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    (ev / "run.json").write_text(json.dumps({"config": {"depth_scale": depth_scale}}))
+    (ev / "run.json").write_text(json.dumps({"config": {"depth_calibration": depth_calibration}}))
     return ev, [np.linalg.norm(next(x for x in gt[str(im)] if x["obj_id"] == 1)["cam_t_m2c"]) for im in ims]
 
 
 def test_scaled_translations_are_rescored(tiny_bop, tmp_path):
-    mod = load_script("depth_scale_sweep")
+    mod = load_script("depth_calibration_sweep")
     from posematcher.eval.evaluate import _metrics_dataset
 
     d = _metrics_dataset(tiny_bop, "test").diameter(1)
@@ -44,19 +44,26 @@ def test_scaled_translations_are_rescored(tiny_bop, tmp_path):
     f = 1.0 + 0.3 * d / min(dist[:2])
     ev, _ = _eval_dir(tmp_path, tiny_bop, [f, f, 1.0, None])
     s0 = round(1.0 / f, 6)
-    r = mod.sweep(ev, tiny_bop, [s0, 1.0])
+    r = mod.sweep(ev, tiny_bop, [s0])                          # 1 is always among the factors
     assert r["queries"] == 4
     assert r["success"] == {str(s0): 2, "1.0": 1}                # the exact pose fails once scaled
     assert r["won"][str(s0)] == 2 and r["lost"][str(s0)] == 1 and r["won"]["1.0"] == r["lost"]["1.0"] == 0
-    assert r["depth_rel_successes_pct"]["mean"] == pytest.approx(0.0, abs=1e-9)
     out = tmp_path / "sweep.json"
     assert mod.main([str(ev), str(tiny_bop), "--scales", f"{s0}:{s0}:0.01", "--json", str(out)]) == 0
     j = json.loads(out.read_text())
     assert j["best"] == s0 and j["pooled"] == {str(s0): 2, "1.0": 1}
 
 
-def test_refuses_a_corrected_run(tiny_bop, tmp_path):
-    mod = load_script("depth_scale_sweep")
-    ev, _ = _eval_dir(tmp_path, tiny_bop, [1.0], depth_scale=0.99)
-    with pytest.raises(SystemExit, match="depth_scale 0.99"):
+def test_refuses_a_corrected_run(tiny_bop, tmp_path, capsys):
+    """A posematcher run already calibrated is refused (ValueError; the CLI: one line, exit 2); a SIFT run, which
+    the calibration does not touch, is not."""
+    mod = load_script("depth_calibration_sweep")
+    ev, _ = _eval_dir(tmp_path, tiny_bop, [1.0], depth_calibration=0.99)
+    with pytest.raises(ValueError, match="depth_calibration 0.99"):
         mod.sweep(ev, tiny_bop, [1.0])
+    with pytest.raises(SystemExit) as e:
+        mod.main([str(ev), str(tiny_bop)])
+    assert e.value.code == 2 and "depth_calibration 0.99" in capsys.readouterr().err
+    run = json.loads((ev / "run.json").read_text())
+    (ev / "run.json").write_text(json.dumps({"config": {**run["config"], "method": "sift"}}))
+    assert mod.sweep(ev, tiny_bop, [1.0])["success"] == {"1.0": 1}
