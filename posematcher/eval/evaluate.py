@@ -438,7 +438,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                        "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
                        "err_add": e["add"], "err_proj": e["proj"], "err_rot": e["rot"], "err_trans": e["trans"],
                        "err_add_init": e0["add"], "err_trans_init": e0["trans"], "reason": res.reason,
-                       "diameter": diameter, "symmetric": symmetric, "timings": dict(res.timings)}
+                       "diameter": diameter, "symmetric": symmetric, "timings": dict(res.timings),
+                       "candidates": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in c.items()}
+                                      for c in res.candidates]}
                 records.append(rec)
                 if cfg.viz_dir is not None and n_viz < cfg.viz_max and box is not None:
                     cap = (f"obj {oid} scene {sid} im {im}: " + ("no pose: " + str(res.reason) if res.R is None else

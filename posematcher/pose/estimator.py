@@ -80,6 +80,9 @@ class PoseResult:
         R_init, t_init: the pose before 3D refinement and the ``depth_calibration`` correction (equal to ``R, t`` when
             both are off).
         rotation_deg: the in-plane rotation hypothesis that gave the pose (degrees; 0 with one hypothesis).
+        candidates: every (rotation, roll) candidate that reached PnP, best first (the order that chose the pose):
+            dicts ``{"R" [3, 3] or None, "t" [3] or None, "n_inliers", "n_matches", "rotation_deg"}``, the PnP
+            poses before the candidate merge and the ``depth_calibration`` (empty for SIFT).
     """
     R: np.ndarray | None
     t: np.ndarray | None
@@ -91,6 +94,7 @@ class PoseResult:
     R_init: np.ndarray | None = None
     t_init: np.ndarray | None = None
     rotation_deg: float = 0.0
+    candidates: tuple = ()
 
     @property
     def ok(self) -> bool:
@@ -288,6 +292,25 @@ def _rank(res: PoseResult) -> tuple[int, int]:
     return (int(res.ok), int(np.count_nonzero(inl)) if res.ok and inl is not None else -1, res.n_matches)
 
 
+def poses_agree(R_a, t_a, R_b, t_b, max_deg: float, max_trans: float) -> bool:
+    """Whether pose b agrees with pose a: rotations less than ``max_deg`` degrees apart and translations less than
+    ``max_trans`` times ``|t_a|`` apart (the candidate merge's test)."""
+    from ..data.geometry import rotation_angle_deg
+
+    t_a, t_b = np.asarray(t_a, np.float64).reshape(3), np.asarray(t_b, np.float64).reshape(3)
+    return bool(rotation_angle_deg(np.asarray(R_a, np.float64), np.asarray(R_b, np.float64)) < max_deg and
+                np.linalg.norm(t_b - t_a) < max_trans * np.linalg.norm(t_a))
+
+
+def _candidate(res: PoseResult) -> dict:
+    """A candidate's entry in ``PoseResult.candidates``."""
+    inl = res.matches.get("inliers")
+    return {"R": None if res.R is None else np.asarray(res.R, np.float64).copy(),
+            "t": None if res.t is None else np.asarray(res.t, np.float64).copy(),
+            "n_inliers": int(np.count_nonzero(inl)) if res.ok and inl is not None else 0,
+            "n_matches": int(res.n_matches), "rotation_deg": float(res.rotation_deg)}
+
+
 def _roll_back(res: PoseResult, Rz: np.ndarray, deg: float) -> PoseResult:
     """A result in the camera rolled by ``Rz`` (``x_rolled = Rz x_cam``) expressed in the query camera."""
     def back(R, t):
@@ -433,7 +456,7 @@ class PoseEstimator:
         if workers > 1:
             tm["pnp"] = wall_pnp            # the stage's wall time, not the sum of its parallel calls
         order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)   # stable: first wins
-        best = results[order[0]]
+        best = dataclasses.replace(results[order[0]], candidates=tuple(_candidate(results[i]) for i in order))
         if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
             t0 = time.perf_counter()
             best = self._merge(best, results[order[1]], K, float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
@@ -452,10 +475,8 @@ class PoseEstimator:
         the pooled inliers (with the new PnP's inlier mask), ``n_matches`` both candidates' matches and ``score``
         the inliers over them.  A point seen by both candidates (two rolls of one crop) counts twice."""
         cfg = self.config
-        from ..data.geometry import rotation_angle_deg
-
-        if not (best.ok and other.ok) or rotation_angle_deg(best.R, other.R) >= cfg.merge_deg or \
-                np.linalg.norm(other.t - best.t) >= cfg.merge_trans * np.linalg.norm(best.t):
+        if not (best.ok and other.ok) or not poses_agree(best.R, best.t, other.R, other.t, cfg.merge_deg,
+                                                         cfg.merge_trans):
             return best
         mb, mo = best.matches, other.matches
         ib, io = np.asarray(mb["inliers"], bool), np.asarray(mo["inliers"], bool)

@@ -107,6 +107,13 @@ class TestInjectedMatches:
         ref, res = poses
         assert ref.ok and res.ok and res.rotation_deg == ref.rotation_deg and np.array_equal(res.R, ref.R)
         np.testing.assert_allclose(res.t, 0.9 * ref.t, rtol=1e-12)
+        # the candidates, best first, are the poses before the merge and the calibration
+        assert len(res.candidates) == 3 and res.candidates[0]["rotation_deg"] == res.rotation_deg
+        inl = [c["n_inliers"] for c in res.candidates]
+        assert inl == sorted(inl, reverse=True) and inl[0] > 0
+        for a, b in zip(ref.candidates, res.candidates):
+            assert np.array_equal(a["R"], b["R"]) and np.array_equal(a["t"], b["t"])
+        assert {c["rotation_deg"] for c in res.candidates} == {0.0, 5.0, 180.0}
 
     def test_candidates_pnp_in_parallel_gives_the_sequential_result(self, model, template, monkeypatch):
         """Several candidates: their PnPs run side by side on the torch threads, each in its own thread, and the
@@ -173,6 +180,10 @@ class TestInjectedMatches:
         assert rotation_angle_deg(res.R, R) < 0.05 and np.abs(res.t - t).max() < 1.0
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # image pixels of the query, not the turned crop
         assert res.matches["inliers"].all() and res.n_matches == 50
+        # one candidate per hypothesis, the one with a pose first; the others have none
+        assert [c["rotation_deg"] for c in res.candidates][0] == 90.0 and len(res.candidates) == 4
+        assert res.candidates[0]["n_inliers"] == 50 and np.array_equal(res.candidates[0]["R"], res.R)
+        assert all(c["R"] is None and c["n_inliers"] == 0 for c in res.candidates[1:])
 
     def test_rotation_candidates_take_the_best_first_passes(self, model, template, monkeypatch):
         """With view retrieval, only the hypotheses whose first pass scores best get the second pass and PnP."""
