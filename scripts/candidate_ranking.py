@@ -131,7 +131,10 @@ def main(argv=None) -> int:
         ap.error("expected a posematcher run")
     cal = float(run["config"].get("depth_calibration") or 1.0)
     per_query = analyse(records, Path(a.bop), cal, a.agree_deg, a.agree_trans, run["config"].get("split", "test"))
-    res = {"bop": str(a.bop), "depth_calibration": cal, "agree_deg": a.agree_deg, "agree_trans": a.agree_trans,
+    from posematcher.ops.cpu import cpu_model_name
+
+    res = {"bop": str(a.bop), "weights_id": run.get("weights_id"), "cpu": cpu_model_name(),
+           "depth_calibration": cal, "agree_deg": a.agree_deg, "agree_trans": a.agree_trans,
            "max_queries": a.max_queries, **tally(per_query)}
     (out / "candidates.json").write_text(json.dumps(per_query, indent=0) + "\n")
     (out / "candidate_ranking.json").write_text(json.dumps(res, indent=1) + "\n")

@@ -59,6 +59,7 @@ def test_end_to_end(tiny_bop, tiny_weights, tmp_path, capsys):
     res = json.loads((out / "candidate_ranking.json").read_text())
     s = json.loads((out / "summary.json").read_text())
     assert res["queries"] == len(per_query) == s["n_queries"]
+    assert res["cpu"] and res["weights_id"].startswith("sha256:")
     assert res["success"]["default"] == round(sum(o["add_s_01d"] * o["n"] for o in s["objects"].values()) / 100)
     assert res["success"]["oracle"] >= max(res["success"][k] for k in ("top1", "support"))
     assert "oracle" in capsys.readouterr().out
