@@ -427,7 +427,7 @@ def _run_estimate(args) -> int:
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
-           "n_matches": res.n_matches, "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
+           "n_matches": res.n_matches, "n_inliers": res.n_inliers,
            "reason": res.reason, "rotation_deg": res.rotation_deg, "timings_ms": {k: round(v, 2) for k, v in res.timings.items()},
            "obj_id": tpl.obj_id}
     text = json.dumps(out, indent=1)

@@ -58,7 +58,7 @@ def rank_query(default_ok: bool, cands: list[dict], cand_ok: list[bool], deg: fl
         raise ValueError(f"cand_ok: expected {len(cands)} entries (one per candidate), got {len(cand_ok)}")
     if not cands:
         return {"default": bool(default_ok), "top1": False, "support": False, "oracle": False}
-    top = max(range(len(cands)), key=lambda i: (int(cands[i]["n_inliers"]), -i))
+    top = 0                                       # the estimator's order: its first candidate has the most inliers
     s = support_choice(cands, deg, trans)
     return {"default": bool(default_ok), "top1": bool(cand_ok[top]),
             "support": bool(default_ok) if s == top else bool(cand_ok[s]), "oracle": bool(any(cand_ok))}

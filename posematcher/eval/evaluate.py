@@ -435,7 +435,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                        "R": None if res.R is None else np.asarray(res.R).tolist(),
                        "t": None if res.t is None else np.asarray(res.t).tolist(),
                        "time": res.timings.get("total", 0.0) / 1e3, "n_matches": res.n_matches,
-                       "n_inliers": int(np.asarray(res.matches.get("inliers", []), bool).sum()),
+                       "n_inliers": res.n_inliers,
                        "err_add": e["add"], "err_proj": e["proj"], "err_rot": e["rot"], "err_trans": e["trans"],
                        "err_add_init": e0["add"], "err_trans_init": e0["trans"], "reason": res.reason,
                        "diameter": diameter, "symmetric": symmetric, "timings": dict(res.timings),

@@ -100,6 +100,12 @@ class PoseResult:
     def ok(self) -> bool:
         return self.R is not None
 
+    @property
+    def n_inliers(self) -> int:
+        """PnP inliers among ``matches`` (0 without an inlier mask)."""
+        inl = self.matches.get("inliers")
+        return 0 if inl is None else int(np.count_nonzero(inl))
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
@@ -288,8 +294,7 @@ def _failure(reason: str, n: int, matches: dict, timings: dict) -> PoseResult:
 
 def _rank(res: PoseResult) -> tuple[int, int]:
     """Order of rotation hypotheses: a pose before none, then PnP inliers, then matches."""
-    inl = res.matches.get("inliers")
-    return (int(res.ok), int(np.count_nonzero(inl)) if res.ok and inl is not None else -1, res.n_matches)
+    return (int(res.ok), res.n_inliers if res.ok else -1, res.n_matches)
 
 
 def poses_agree(R_a, t_a, R_b, t_b, max_deg: float, max_trans: float) -> bool:
@@ -304,10 +309,9 @@ def poses_agree(R_a, t_a, R_b, t_b, max_deg: float, max_trans: float) -> bool:
 
 def _candidate(res: PoseResult) -> dict:
     """A candidate's entry in ``PoseResult.candidates``."""
-    inl = res.matches.get("inliers")
     return {"R": None if res.R is None else np.asarray(res.R, np.float64).copy(),
             "t": None if res.t is None else np.asarray(res.t, np.float64).copy(),
-            "n_inliers": int(np.count_nonzero(inl)) if res.ok and inl is not None else 0,
+            "n_inliers": res.n_inliers if res.ok else 0,
             "n_matches": int(res.n_matches), "rotation_deg": float(res.rotation_deg)}
 
 

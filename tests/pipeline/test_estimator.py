@@ -182,7 +182,7 @@ class TestInjectedMatches:
         assert res.matches["inliers"].all() and res.n_matches == 50
         # one candidate per hypothesis, the one with a pose first; the others have none
         assert [c["rotation_deg"] for c in res.candidates][0] == 90.0 and len(res.candidates) == 4
-        assert res.candidates[0]["n_inliers"] == 50 and np.array_equal(res.candidates[0]["R"], res.R)
+        assert res.candidates[0]["n_inliers"] == 50 == res.n_inliers and np.array_equal(res.candidates[0]["R"], res.R)
         assert all(c["R"] is None and c["n_inliers"] == 0 for c in res.candidates[1:])
 
     def test_rotation_candidates_take_the_best_first_passes(self, model, template, monkeypatch):
