@@ -39,8 +39,11 @@ define cmake_build
 	$(VENV)/bin/cmake --build $(1)
 endef
 
+# The native module (posematcher/_core, -march=native) and the x86-64 levels a wheel carries
+# (posematcher/_core_{baseline,avx2,avx512}), in place; tests/ops/test_isa_levels.py runs the kernel suite at each.
+ISA_LEVELS := baseline;avx2;avx512
 build: venv
-	$(call cmake_build,build/release,-DPOSEMATCHER_INPLACE=ON -DPOSEMATCHER_NATIVE=ON)
+	$(call cmake_build,build/release,-DPOSEMATCHER_INPLACE=ON -DPOSEMATCHER_NATIVE=ON "-DPOSEMATCHER_ISA_LEVELS=$(ISA_LEVELS)")
 
 test: build
 	POSEMATCHER_REQUIRE_CORE=1 $(PY) -m pytest $(PYTEST_ARGS)

@@ -637,8 +637,9 @@ void define(py::module_& m) {
       (std::string("ADD-S (BOP pose_error.adi), exact, via a KD-tree built for this call (and, with many poses, a "
                    "cell grid; grid=-1 auto, 0 tree only, 1 grid) ") + kPoseDoc).c_str());
 
+  // module_local: every ISA build of the core defines this type; two of them loaded in one process must not clash
   py::class_<pm::PointIndex, std::shared_ptr<pm::PointIndex>>(
-      m, "PointIndex",
+      m, "PointIndex", py::module_local(),
       "Exact KD-tree over model points [P, 3] (float32/float64, copied to float64), built once; immutable and\n"
       "safe to query from several threads.")
       .def(py::init([](const py::object& points, int leaf_size) {
@@ -717,8 +718,18 @@ void define(py::module_& m) {
 }  // namespace pose_metrics_binding
 // ==== end section: pose_metrics ====
 
-PYBIND11_MODULE(_core, m) {
+// The module's name and instruction-set level come from the build (cmake/PosematcherOptions.cmake): one source,
+// several modules in a wheel (_core_baseline, _core_avx2, _core_avx512), loaded by posematcher/ops/_core.py.
+#ifndef PM_MODULE_NAME
+#define PM_MODULE_NAME _core
+#endif
+#ifndef PM_ISA
+#define PM_ISA "native"
+#endif
+
+PYBIND11_MODULE(PM_MODULE_NAME, m) {
   m.doc() = "posematcher C++/Eigen CPU kernels (see posematcher.ops for the typed, autograd-aware API)";
+  m.attr("isa") = PM_ISA;
 #ifdef _OPENMP
   m.attr("has_openmp") = true;
 #else

@@ -66,11 +66,18 @@ f = os.path.realpath(posematcher.__file__)
 site = os.path.realpath(os.path.join(sys.prefix, "lib"))
 assert f.startswith(site + os.sep), f"posematcher imported from {f}, not from the smoke venv"
 assert ops.HAS_CORE, "the wheel's posematcher._core did not load"
+# the wheel carries the kernels for every x86-64 level and loads the best this CPU runs (no -march=native module)
+import glob
+from posematcher.ops.cpu import ISA_LEVELS, isa_levels
+pkg = os.path.dirname(f)
+have = sorted(os.path.basename(p).split(".")[0] for p in glob.glob(os.path.join(pkg, "_core*.so")))
+assert have == sorted(f"_core_{lv}" for lv in ISA_LEVELS), f"the wheel's kernel modules: {have}"
+assert ops.CORE_ISA == isa_levels()[0], f"loaded {ops.CORE_ISA}, this CPU runs {isa_levels()}"
 core = os.path.realpath(ops._core.core.__file__)
 assert core.startswith(site + os.sep), f"posematcher._core loaded from {core}, not from the smoke venv"
 bad = [p for p in sys.path if p and os.path.realpath(p) in (root, os.path.join(root, "posematcher"))]
 assert not bad and os.path.realpath(os.getcwd()) != root, f"source tree on sys.path: {bad}"
-print("wheel_smoke: posematcher", f, "core", os.path.basename(ops._core.core.__file__))
+print("wheel_smoke: posematcher", f, "core", os.path.basename(ops._core.core.__file__), "isa", ops.CORE_ISA)
 EOF
 
 "$VPY" -c "

@@ -15,9 +15,15 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-__all__ = ["PRECISIONS", "cpu_flags", "cpu_model_name", "has_native_bf16", "resolve_precision", "simd_level"]
+__all__ = ["PRECISIONS", "ISA_LEVELS", "cpu_flags", "isa_levels", "cpu_model_name", "has_native_bf16", "resolve_precision", "simd_level"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
+# The x86-64 levels the kernels are built for (a wheel carries one module each), best first, and the CPU flags
+# (``/proc/cpuinfo`` names; the kernel lists AVX ones only where the OS saves their state) each needs.
+ISA_LEVELS = ("avx512", "avx2", "baseline")
+_V3 = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"})
+_ISA_FLAGS = {"avx512": _V3 | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}, "avx2": _V3,
+              "baseline": frozenset()}
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
@@ -46,6 +52,18 @@ def cpu_model_name() -> str:
         if line.startswith("model name"):
             return line.split(":", 1)[1].strip() or "unknown"
     return "unknown"
+
+
+def isa_levels(flags: frozenset[str] | None = None) -> tuple[str, ...]:
+    """The :data:`ISA_LEVELS` this CPU runs (``flags``: a ``/proc/cpuinfo`` flag set, default this CPU's), best
+    first; ``("baseline",)`` where the flags are unknown.
+
+    Example:
+        >>> isa_levels(frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"}))
+        ('avx2', 'baseline')
+    """
+    f = cpu_flags() if flags is None else frozenset(flags)
+    return tuple(lv for lv in ISA_LEVELS if _ISA_FLAGS[lv] <= f)
 
 
 def simd_level() -> str:
