@@ -17,17 +17,25 @@ refine, total) are printed by running this file directly (``--precision fp32,bf1
 
     python bench/bm_pipeline.py [--points 16384] [--threads 1,2] [--repeats 5] [--precision fp32]
 
-``--shipped BOP_DIR`` times the shipped weights instead, with the estimator's default settings (those recorded
-with the weights, rotation hypotheses included; ``--set KEY=VALUE`` changes one for a comparison row) on real
-rendered queries of one object of a benchmark, kernel and pure-torch paths, with the network's stages
-(``backbone``, ``io_layers``, ``matcher``: wall time of those modules, summed over the hypotheses and passes) beside
-the estimator's own (``crop``, ``retrieval_pass1``, ``model``, ``pnp``, ``refine``, ``total``)::
+``--shipped BOP_DIR`` times what a user runs instead: the shipped weights, the template ``posematcher evaluate``
+builds with no flags, real rendered queries of one object of a benchmark with their visible boxes, and for each
+pipeline (``default``: the settings recorded with the weights, what ``evaluate`` runs with no flags;
+``rotation-grid``: the 3-query-rotation search it replaced; ``--set KEY=VALUE``: a ``custom`` one) the kernel and
+pure-torch paths side by side, with the estimator's stages (``crop``, ``retrieval_pass1``, ``roll_refine``,
+``model``, ``pnp``, ``refine``, ``total`` = what ``evaluate`` records as a query's ``time``) and the network's
+(``backbone``, ``io_layers``, ``matcher``: wall time of those modules over every pass).  It prints the CPU, the
+kernels' instruction-set level, where ``posematcher`` was imported from and the load average at the start and the
+end (a quiet machine: about 0 at the start)::
 
     python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10 [--json FILE]
-        [--weights posematcher/weights/cpu_small.safetensors]        # another weights file, for comparison
+        [--templates DIR] [--pipelines default,rotation-grid] [--paths kernel,torch] [--set KEY=VALUE]
+
+To time an installed wheel rather than the source tree, run a copy of ``bench/`` and ``tests/`` from outside the
+tree with the wheel's interpreter (``posematcher`` is then imported from its site-packages; the output names it).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -148,60 +156,78 @@ class _StageClock:
         return out
 
 
-STAGES = ("crop", "backbone", "io_layers", "matcher", "retrieval_pass1", "model", "pnp", "refine", "total")
+STAGES = ("crop", "backbone", "retrieval_pass1", "io_layers", "matcher", "roll_refine", "model", "pnp", "refine",
+          "total")
+
+# The pipelines compared side by side (EstimatorConfig changes on top of the weights' recorded settings):
+# "default" is what `evaluate` runs with no flags; "rotation-grid" the search it replaced (3 query rotations x the
+# template's 8 rolls, no roll refinement).
+PIPELINES = {"default": {}, "rotation-grid": {"rotations": (0.0, 15.0, 30.0), "roll_refine": False}}
 
 
-def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, settings: dict,
-             template_rotations: tuple[float, ...] | None = None, weights: str | None = None) -> list[dict]:
-    """The shipped weights with the estimator's defaults (the settings recorded with the weights, rotation
-    hypotheses included; ``settings`` changes some) on the first ``queries`` test queries of object ``obj_id`` of
-    a BOP benchmark (e.g. the HOPE one-shot set); the template (rotated copies: ``template_rotations``, None =
-    the weights' setting) is built once (or loaded from ``templates``) outside the timing.  ``weights``: another
-    weights file than the shipped default (its own recorded settings apply)."""
+def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, pipelines: dict,
+             weights: str | None = None, paths: tuple[str, ...] = ("kernel", "torch")) -> list[dict]:
+    """The shipped weights (or ``weights``) on the first ``queries`` test queries of object ``obj_id`` of a BOP
+    benchmark, for each of ``pipelines`` (name -> EstimatorConfig changes) and each path (``kernel``: the C++
+    kernels, ``torch``: the pure-torch references).  The template is the one ``posematcher evaluate`` uses with no
+    flags (:func:`posematcher.eval.evaluate.template_for`: the weights' template settings), built once outside the
+    timing (or loaded from ``templates``, the folder ``evaluate --templates`` writes); the boxes are the queries'
+    visible boxes.  The estimator's own stage timings (what ``evaluate`` records per query: ``total`` is its
+    ``time``) are reported beside the network's (``backbone``, ``io_layers``, ``matcher``: wall time of those
+    modules over every pass)."""
     import statistics
 
+    import numpy as np
     import torch
 
     from posematcher.data.bop import BopDataset
-    from posematcher.pose import PoseEstimator, ReferenceViews, Template, build_template
+    from posematcher.eval.evaluate import EvalConfig, template_for
+    from posematcher.pose import PoseEstimator, ReferenceViews
     from posematcher.pose.weights import inference_settings, load_model
 
     torch.set_num_threads(threads)
     model, wid = load_model(weights)
-    rots = [float(a) for a in (template_rotations or inference_settings(model)["template_rotations"])]
+    cfg = EvalConfig().resolved(model)
     tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
-    tpl = Template.load(tp) if tp is not None and tp.is_file() else None
-    if tpl is None or tpl.weights_id != wid or list(tpl.rotations) != rots:
-        tpl = build_template(ReferenceViews.from_bop(bop, obj_id, "train"), model=model, weights_id=wid,
-                             rotations=rots)
-        if tp is not None:
-            tp.parent.mkdir(parents=True, exist_ok=True)
-            tpl.save(tp)
+    if tp is not None:
+        tp.parent.mkdir(parents=True, exist_ok=True)
+    tpl = template_for(ReferenceViews.from_bop(bop, obj_id, "train"), tp, cfg, model, wid,
+                       inference_settings(model)["template_crop_pad"])
     test = BopDataset(bop, split="test")
     insts = [i for i in test.instances() if i.obj_id == obj_id][:queries]
+    data = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib)) for i in insts]
     clock = _StageClock(model)
     out = []
-    for use in (True, False):
-        model.use_kernels = use
-        est = PoseEstimator(tpl, model=model, use_kernels=use, **settings)
-        data = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib)) for i in insts]
-        est.estimate(*data[0])                            # warm-up (also builds the template's object cache)
-        clock.take()
-        rows = []
-        for q in data:
-            r = est.estimate(*q)
-            rows.append({**r.timings, **clock.take()})
-        med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in STAGES}
-        c = est.config
-        print(f"| {'kernel' if use else 'torch'} | {threads} | {tpl.num_points} | {c.first_pass_points or tpl.num_points} | "
-              f"{len(c.rotations)}/{c.rotation_candidates or len(c.rotations)} | {c.retrieval_views} | "
-              + " | ".join(f"{med[k]:.1f}" for k in STAGES) + " |", flush=True)
-        out.append({"path": "kernel" if use else "torch", "weights_id": wid, "threads": threads,
-                    "points": tpl.num_points, "template_rotations": rots, "first_pass_points": c.first_pass_points, "crop_size": c.crop_size,
-                    "rotations": list(c.rotations), "rotation_candidates": c.rotation_candidates,
-                    "retrieval_views": c.retrieval_views, "depth_calibration": c.depth_calibration,
-                    "settings_changed": settings, "queries": len(rows),
-                    "median_ms": med})
+    for name, settings in pipelines.items():
+        poses = {}
+        for path in paths:
+            use = path == "kernel"
+            model.use_kernels = use
+            est = PoseEstimator(tpl, model=model, use_kernels=use, **settings)
+            est.estimate(*data[0])                        # warm-up (also builds the template's object cache)
+            clock.take()
+            rows, res = [], []
+            for q in data:
+                r = est.estimate(*q)
+                res.append(r)
+                rows.append({**r.timings, **clock.take()})
+            med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in STAGES}
+            poses[path] = res
+            c = est.config
+            print(f"| {name} | {path} | {threads} | {len(c.rotations)} | {'on' if c.roll_refine else 'off'} | "
+                  + " | ".join(f"{med[k]:.1f}" for k in STAGES) + " |", flush=True)
+            out.append({"pipeline": name, "path": path, "weights_id": wid, "threads": threads,
+                        "points": tpl.num_points, "template_rotations": list(tpl.rotations),
+                        "settings": {k: (list(v) if isinstance(v, tuple) else v)
+                                     for k, v in dataclasses.asdict(c).items()},
+                        "settings_changed": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
+                        "queries": len(rows), "median_ms": med})
+        if len(poses) == 2:                               # the two paths' poses, query for query
+            a, b = poses["kernel"], poses["torch"]
+            same = sum(int(x.ok == y.ok and (not x.ok or (np.abs(x.R - y.R).max() < 1e-3 and
+                                                           np.abs(x.t - y.t).max() < 0.1)))
+                       for x, y in zip(a, b))
+            out[-1]["same_poses_as_kernel"] = out[-2]["same_poses_as_kernel"] = f"{same}/{len(a)}"
     return out
 
 
@@ -238,35 +264,43 @@ if __name__ == "__main__":
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--templates", default=None, help="template cache folder (--shipped)")
     ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
-    ap.add_argument("--template-rotations", default=None, metavar="DEG,DEG,...",
-                    help="--shipped: rotated copies of the reference crops in the template (default: the weights')")
     ap.add_argument("--weights", default=None, metavar="FILE",
                     help="--shipped: time this weights file instead of the default one (e.g. an earlier default)")
+    ap.add_argument("--pipelines", default="default,rotation-grid",
+                    help=f"--shipped: the pipelines side by side, of {sorted(PIPELINES)} (comma-separated)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="--shipped: an estimator setting other than the weights' (e.g. first_pass_points=8192)")
+                    help="--shipped: one more pipeline, 'custom': the default with these estimator settings changed")
+    ap.add_argument("--paths", default="kernel,torch", help="--shipped: kernel, torch or both")
     a = ap.parse_args()
     if a.shipped:
         import os
 
-        settings = dict(_setting(t) for t in a.set)
+        import posematcher
+        from posematcher.ops import CORE_ISA
+        from posematcher.ops.cpu import cpu_model_name, simd_level
+
+        pipes = {n: PIPELINES[n] for n in a.pipelines.split(",") if n}
+        if a.set:
+            pipes["custom"] = dict(_setting(t) for t in a.set)
         load = os.getloadavg()[0]
-        print("| path | threads | points | pass-1 points | rotations/candidates | retrieval | "
-              + " | ".join(STAGES) + " |\n|---|---:|---:|---:|---|---:|" + "---:|" * len(STAGES))
+        print(f"CPU {cpu_model_name()} ({simd_level()}), kernels {CORE_ISA} from {Path(posematcher.__file__).parent}, "
+              f"load average at the start {load:.2f}")
+        print("| pipeline | path | threads | query rotations | roll refine | " + " | ".join(STAGES) + " |\n"
+              "|---|---|---:|---:|---|" + "---:|" * len(STAGES))
         rows = [r for t in (int(x) for x in a.threads.split(","))
-                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, settings,
-                                  tuple(float(x) for x in a.template_rotations.split(","))
-                                  if a.template_rotations else None, a.weights)]
+                for r in _shipped(a.shipped, a.obj_id, t, a.queries, a.templates, pipes, a.weights,
+                                  tuple(a.paths.split(",")))]
+        load_end = os.getloadavg()[0]
         if a.json:
             import json
 
-            from posematcher.ops.cpu import cpu_model_name, simd_level
-
             Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(a.json).write_text(json.dumps({"bench": "bm_pipeline --shipped", "cpu": cpu_model_name(),
-                                                "simd": simd_level(), "load_average_at_start": round(load, 2),
-                                                "benchmark": Path(a.shipped).name, "obj_id": a.obj_id,
-                                                "weights": a.weights or "default",
-                                                "rows": rows}, indent=1) + "\n")
+            Path(a.json).write_text(json.dumps({
+                "bench": "bm_pipeline --shipped", "cpu": cpu_model_name(), "simd": simd_level(),
+                "kernels_isa": CORE_ISA, "posematcher": str(Path(posematcher.__file__).parent),
+                "load_average_at_start": round(load, 2), "load_average_at_end": round(load_end, 2),
+                "benchmark": Path(a.shipped).name, "obj_id": a.obj_id, "weights": a.weights or "default",
+                "rows": rows}, indent=1) + "\n")
         raise SystemExit(0)
     print("| path | precision | threads | points | crop | model | pnp | refine | total |\n"
           "|---|---|---:|---:|---:|---:|---:|---:|---:|")

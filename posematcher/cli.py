@@ -352,6 +352,10 @@ def _estimator_flags(p) -> None:
     p.add_argument("--depth-calibration", type=float, default=None, metavar="S",
                    help="the final pose's translation multiplied by S, the weights' depth calibration (1: off; "
                         "default: the weights' setting)")
+    p.add_argument("--roll-refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="with view retrieval and rotated template copies: the best pose's residual roll against its "
+                        "reference view taken out (the crop rolled by it, one more second pass; default: the "
+                        "weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
@@ -504,7 +508,7 @@ def _run_evaluate(args) -> int:
                      rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
                      first_pass_layers=args.first_pass_layers,
                      corr_window=args.corr_window, corr_temperature=args.corr_temperature,
-                     depth_calibration=args.depth_calibration, refine=args.refine,
+                     depth_calibration=args.depth_calibration, roll_refine=args.roll_refine, refine=args.refine,
                      grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
                      reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz,
                      **{k: getattr(args, k) for k in ESTIMATOR_SETTINGS},

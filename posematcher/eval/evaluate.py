@@ -71,6 +71,7 @@ class EvalConfig:
     corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
     corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
     depth_calibration: float | None = None       # the final translation times this (EstimatorConfig; 1 = off)
+    roll_refine: bool | None = None              # the residual roll taken out from the pose (EstimatorConfig)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None

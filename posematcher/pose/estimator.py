@@ -58,7 +58,7 @@ REFINE_MODES = ("3d", "2d", "none")
 # EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
 # expose (None there = the weights' setting).
 WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
-                    "first_pass_layers", "corr_window", "corr_temperature", "depth_calibration")
+                    "first_pass_layers", "corr_window", "corr_temperature", "depth_calibration", "roll_refine")
 # EstimatorConfig fields the weights do not record that `evaluate` and the CLI also expose (None there = this
 # class's default).
 ESTIMATOR_SETTINGS = ("robust_px", "subcell_temperature", "merge_deg")
@@ -171,6 +171,12 @@ class EstimatorConfig:
             (:func:`~posematcher.model.correlation_refine`; no trained fine matcher needed).  Not with
             ``refine="2d"``.
         corr_temperature: the softmax temperature of ``corr_window`` (> 0).
+        roll_refine: with view retrieval and rotated copies in the template: after the candidates' PnP, the best
+            pose's residual roll against its candidate's best reference view (the in-plane angle of ``R_view R^T``)
+            is taken out -- the query crop rolled by it, the second pass run again on the same views, PnP -- and
+            the better of the two results (PnP inliers) kept: the roll comes from the correspondences instead of
+            a grid of query rotations (one first pass instead of one per rotation).  Residuals under 1 degree are
+            left alone.  False (default): off.
         depth_calibration: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
             weights' systematic depth bias, chosen on validation objects and recorded with the weights.  Scaling
             ``t`` moves the object along the rays through it: its projected centre stays, its image size changes
@@ -197,6 +203,7 @@ class EstimatorConfig:
     corr_window: int = 0
     corr_temperature: float = 0.1
     depth_calibration: float = 1.0
+    roll_refine: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -244,6 +251,8 @@ class EstimatorConfig:
         if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
                 and 0 < self.corr_temperature < float("inf")):
             raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
+        if not isinstance(self.roll_refine, (bool, np.bool_)):
+            raise TypeError(f"roll_refine: expected a bool, got {self.roll_refine!r}")
         d = self.depth_calibration
         if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (math.isfinite(d) and d > 0):
             raise ValueError(f"depth_calibration: expected a finite number > 0 (1: off), got {d!r}")
@@ -305,6 +314,21 @@ def poses_agree(R_a, t_a, R_b, t_b, max_deg: float, max_trans: float) -> bool:
     t_a, t_b = np.asarray(t_a, np.float64).reshape(3), np.asarray(t_b, np.float64).reshape(3)
     return bool(rotation_angle_deg(np.asarray(R_a, np.float64), np.asarray(R_b, np.float64)) < max_deg and
                 np.linalg.norm(t_b - t_a) < max_trans * np.linalg.norm(t_a))
+
+
+def residual_roll_deg(R_view, R) -> float:
+    """The roll about the optical axis, degrees, that best turns the pose ``R`` towards the reference view's pose
+    ``R_view`` (both object-to-camera ``[3, 3]``): the angle of the z-rotation closest to ``R_view R^T`` (exact
+    when the two views differ by a roll only).  Rolling the query camera by it (:func:`roll_crop`) leaves the
+    object at the reference view's in-plane orientation.
+
+    Example:
+        >>> from posematcher.data.geometry import rot_z
+        >>> round(residual_roll_deg(rot_z(30.0) @ rot_z(-5.0), rot_z(-5.0)), 6)
+        30.0
+    """
+    M = np.asarray(R_view, np.float64).reshape(3, 3) @ np.asarray(R, np.float64).reshape(3, 3).T
+    return float(np.degrees(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])))
 
 
 def _candidate(res: PoseResult) -> dict:
@@ -406,37 +430,14 @@ class PoseEstimator:
         K = check_K(K)
         cfg = self.config
         tm: dict[str, float] = {}
-        t0 = time.perf_counter()
-        S = cfg.crop_size
-        crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
-        tm["crop"] = (time.perf_counter() - t0) * 1e3
-        hyps = []                                   # (degrees, crop, K_crop, affine, roll) per hypothesis
-        for deg in cfg.rotations:
-            if float(deg) % 360.0 == 0.0:
-                hyps.append((0.0, crop, Kc, A, None))
-                continue
-            t0 = time.perf_counter()
-            crop_r, Kr, Arot, Rz = roll_crop(rgb, Kc, A, float(deg), (S, S))
-            hyps.append((float(deg), crop_r, Kr, Arot, Rz))
-            tm["crop"] += (time.perf_counter() - t0) * 1e3
+        crop, Kc, A, hyps = self._hypotheses(rgb, K, bbox, tm)
         first: list = [None] * len(hyps)
-        k = cfg.retrieval_views
-        n_roll = self._n_rolls
         # (query hypothesis, template roll): the candidates of the second pass; roll None = any view
         jobs: list[tuple[int, int | None]] = [(j, None) for j in range(len(hyps))]
-        n_pairs = len(hyps) * n_roll
-        n_cand = n_pairs if cfg.rotation_candidates == 0 else min(cfg.rotation_candidates, n_pairs)
-        if self._retrieval and (n_cand < len(hyps) or n_roll > 1):
-            # the first pass of every hypothesis; the second pass, PnP and refinement only for the n_cand
-            # candidates with the best retrieval score (summed score of the k best views; with rotated copies
-            # in the template, of the k best views of one roll: a candidate is a query rotation and a roll)
+        if self._ranks_candidates(len(hyps)):
             t0 = time.perf_counter()
-            cands = []
-            for j, h in enumerate(hyps):
-                first[j] = self._first_pass(h[1])
-                cands += [(score, j, r) for score, r in self.roll_scores(self.view_scores(first[j]), k)]
-            keep = sorted(np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:n_cand].tolist())
-            jobs = [(cands[i][1], cands[i][2]) for i in keep]
+            first, ranked = self._retrieve(hyps)
+            jobs = sorted((j, r) for _, j, r in ranked)
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
         # the network of every candidate, then their PnPs: side by side on the torch threads (OpenCV and NumPy
         # release the GIL; each PnP seeds its own thread's RNG, so the results are those of a sequential run)
@@ -460,6 +461,15 @@ class PoseEstimator:
         if workers > 1:
             tm["pnp"] = wall_pnp            # the stage's wall time, not the sum of its parallel calls
         order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)   # stable: first wins
+        if cfg.roll_refine and self._retrieval and self._n_rolls > 1 and results[order[0]].ok:
+            t0 = time.perf_counter()
+            j, roll = jobs[order[0]]
+            extra = self._roll_refined(rgb, crop, Kc, A, first[j], roll, results[order[0]])
+            tm["roll_refine"] = (time.perf_counter() - t0) * 1e3
+            if extra is not None:
+                results.append(extra)
+                jobs.append((j, roll))
+                order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)
         best = dataclasses.replace(results[order[0]], candidates=tuple(_candidate(results[i]) for i in order))
         if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
             t0 = time.perf_counter()
@@ -471,6 +481,76 @@ class PoseEstimator:
         best.timings["hypotheses"] = float(len(cfg.rotations))
         best.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return best
+
+    def retrieve(self, image, K, bbox=None) -> list[dict]:
+        """The retrieval stage alone: the candidates that :meth:`estimate` sends on to the second pass, best
+        first, as dicts ``{"score", "rotation_deg" (the query rotation), "roll" (the template roll index, None
+        without rotated copies), "views" (int64 [k]: the template views of the second pass)}``.  Empty when the
+        estimator does not rank candidates (no view retrieval, or one query rotation without rotated copies and
+        no ``rotation_candidates`` limit)."""
+        rgb = check_rgb(image)
+        _, _, _, hyps = self._hypotheses(rgb, check_K(K), bbox, {})
+        if not self._ranks_candidates(len(hyps)):
+            return []
+        first, ranked = self._retrieve(hyps)
+        k = self.config.retrieval_views
+        return [{"score": float(sc), "rotation_deg": hyps[j][0], "roll": r,
+                 "views": self._top_views(self.view_scores(first[j]), k, r)[1]} for sc, j, r in ranked]
+
+    def _hypotheses(self, rgb: np.ndarray, K: np.ndarray, bbox, tm: dict) -> tuple:
+        """``(crop, K_crop, A, hyps)``: the box zoom-in and, per query rotation of ``rotations``, ``(degrees, crop,
+        K_crop, image -> crop affine, Rz or None)`` (adds the ``crop`` time to ``tm``)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        S = cfg.crop_size
+        crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
+        hyps = []
+        for deg in cfg.rotations:
+            if float(deg) % 360.0 == 0.0:
+                hyps.append((0.0, crop, Kc, A, None))
+            else:
+                crop_r, Kr, Arot, Rz = roll_crop(rgb, Kc, A, float(deg), (S, S))
+                hyps.append((float(deg), crop_r, Kr, Arot, Rz))
+        tm["crop"] = tm.get("crop", 0.0) + (time.perf_counter() - t0) * 1e3
+        return crop, Kc, A, hyps
+
+    def _n_candidates(self, n_hyps: int) -> int:
+        n_pairs = n_hyps * self._n_rolls
+        return n_pairs if self.config.rotation_candidates == 0 else min(self.config.rotation_candidates, n_pairs)
+
+    def _ranks_candidates(self, n_hyps: int) -> bool:
+        """Whether a first pass ranks (query rotation, roll) candidates before the second pass."""
+        return self._retrieval and (self._n_candidates(n_hyps) < n_hyps or self._n_rolls > 1)
+
+    def _retrieve(self, hyps: list) -> tuple[list, list]:
+        """The first pass of every hypothesis and the ``n`` best (query rotation, roll) candidates by retrieval
+        score (the summed score of the ``retrieval_views`` best views of one roll; ``rotation_candidates``):
+        ``(first passes, [(score, hypothesis index, roll), ...] best first)``."""
+        k = self.config.retrieval_views
+        first, cands = [], []
+        for j, h in enumerate(hyps):
+            first.append(self._first_pass(h[1]))
+            cands += [(score, j, r) for score, r in self.roll_scores(self.view_scores(first[j]), k)]
+        order = np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:self._n_candidates(len(hyps))]
+        return first, [cands[i] for i in order.tolist()]
+
+    def _roll_refined(self, rgb: np.ndarray, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None,
+                      roll: int | None, res: PoseResult) -> PoseResult | None:
+        """``roll_refine``: the second pass, PnP and refinement again on the query crop rolled by the residual roll
+        between ``res`` (a pose in the query camera) and the best reference view of ``roll`` in the first pass
+        ``pred1``, against the same views; None when the residual is under 1 degree.  The result is in the query
+        camera, its ``rotation_deg`` the roll applied."""
+        S = crop.shape[0]
+        scores = self.view_scores(pred1)
+        v = int(self._top_views(scores, 1, roll)[1][0])
+        deg = residual_roll_deg(self.template.view_R[v].double().numpy(), res.R)
+        if abs(deg) < 1.0:
+            return None
+        crop_r, Kr, Ar, Rz = roll_crop(rgb, Kc, A, deg, (S, S))
+        sel = self.retrieve_points(pred1, self.config.retrieval_views, roll)
+        net = self._network(crop_r, Kr, Ar, None, roll, sel=sel)
+        out = self._pose(*net)
+        return _roll_back(out, Rz, deg)
 
     def _merge(self, best: PoseResult, other: PoseResult, K: np.ndarray, scale: float) -> PoseResult:
         """``best`` or, when ``other``'s pose agrees with it (``merge_deg``, ``merge_trans``), the PnP pose of the
@@ -533,21 +613,24 @@ class PoseEstimator:
         return self._sub
 
     def _network(self, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None = None,
-                 roll: int | None = None) -> tuple:
+                 roll: int | None = None, sel: torch.Tensor | None = None) -> tuple:
         """The network on one query crop (uint8 ``[S, S, 3]``, its ``K_crop``, image -> crop affine ``A``;
-        ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template roll only):
+        ``pred1``: its first pass when already run; ``roll``: retrieve the views of this template roll only; ``sel``:
+        the template points of a second pass given, no first pass):
         the arguments of :meth:`_pose` (matches in crop pixels, their 3D points, confidences and template indices,
         ``Kc``, ``A``, the timings so far and, for the 3D refinement, the network's output), whose pose is that of
         the camera ``K_crop`` describes."""
         cfg = self.config
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
-        pred = self._first_pass(crop) if pred1 is None else pred1
-        sel = None
-        if self._retrieval:
-            tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
-            sel = self.retrieve_points(pred, cfg.retrieval_views, roll)
-            feats = pred.get("backbone_feats")            # the crop's backbone output from pass 1
+        feats = None
+        if sel is None:
+            pred = self._first_pass(crop) if pred1 is None else pred1
+            if self._retrieval:
+                tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
+                sel = self.retrieve_points(pred, cfg.retrieval_views, roll)
+                feats = pred.get("backbone_feats")        # the crop's backbone output from pass 1
+        if sel is not None:
             data = {"image": _crop_tensor(crop), **{k: v[:, sel] for k, v in self._obj.items()}}
             if feats is not None:
                 data["image_feats"] = feats

@@ -849,3 +849,104 @@ class TestCandidateMerge:
         monkeypatch.setattr(on, "_merge", lambda *a, **k: calls.append(a) or real(*a, **k))
         on.estimate(img, K)
         assert len(calls) == 1
+
+
+class TestRollRefine:
+    """``roll_refine``: the residual roll of the best pose against its reference view taken out by one more
+    second pass on the rolled crop."""
+
+    def test_residual_roll_of_pure_rolls_and_tilted_views(self):
+        from posematcher.data.geometry import rot_z
+        from posematcher.pose.estimator import residual_roll_deg
+
+        R = random_rotations(1, 7)[0]
+        for deg in (-170.0, -22.5, 0.0, 7.5, 90.0, 179.0):
+            assert residual_roll_deg(rot_z(deg) @ R, R) == pytest.approx(deg, abs=1e-9)
+        # a reference view 10 degrees out of plane from the query: the roll is still found to about a degree
+        tilt = cv2_rodrigues([np.radians(10.0), 0.0, 0.0])
+        assert residual_roll_deg(rot_z(30.0) @ tilt @ R, R) == pytest.approx(30.0, abs=1.0)
+
+    def _scene(self, model, **config):
+        tpl = build_template(plane_views(4), model=model, weights_id="test:tiny", max_points=200, crop_size=64,
+                             rotations=(0.0, 120.0, 240.0))
+        X, R, t = _object_and_pose(2)
+        uv = (X @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        x0, y0 = uv.min(0)
+        bbox = [x0, y0, *(uv.max(0) - uv.min(0))]
+        est = PoseEstimator(tpl, model=tiny_pose_model(coarse={"threshold": 0.0}), crop_size=64, refine="none",
+                            retrieval_views=2, rotation_candidates=1, merge_deg=0.0, **config)
+        return tpl, X, R, t, uv, bbox, est
+
+    def _fake_network(self, est, X, uv, monkeypatch):
+        """The network replaced: the object's true projections in the crop it is given (``A``), half of them
+        moved 30 px off on the first call; records each call's (A, roll, sel)."""
+        from posematcher.data.geometry import apply_affine
+
+        calls = []
+
+        def net(crop, Kc, A, pred1=None, roll=None, sel=None):
+            kp = apply_affine(np.asarray(A, np.float64), uv)
+            if not calls:
+                kp = kp.copy()
+                kp[::2] += 30.0
+            calls.append((np.asarray(A, np.float64), roll, None if sel is None else sel.clone()))
+            n = len(kp)
+            return kp, X.astype(np.float64), np.ones(n), Kc, A, np.arange(n), {}, None
+
+        fixed = torch.tensor([0.1, 0.3, 0.9, 0.05, 0.2, 0.8, 0.01, 0.4, 0.03, 0.02, 0.04, 0.7])
+        monkeypatch.setattr(est, "view_scores", lambda pred: fixed.clone())
+        monkeypatch.setattr(est, "_network", net)
+        return calls
+
+    def test_second_pass_on_the_crop_rolled_by_the_residual(self, model, monkeypatch):
+        from posematcher.pose.estimator import residual_roll_deg
+
+        tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=True)
+        calls = self._fake_network(est, X, uv, monkeypatch)
+        first = {}
+        real_pose = est._pose
+
+        def pose(*a):
+            res = real_pose(*a)
+            first.setdefault("res", res)
+            return res
+
+        monkeypatch.setattr(est, "_pose", pose)
+        image = np.zeros((240, 320, 3), np.uint8)
+        res = est.estimate(image, K, bbox)
+        assert len(calls) == 2                                  # the candidate, then the rolled crop
+        (A0, roll0, _), (A1, roll1, sel1) = calls
+        assert roll0 == roll1 == 2                              # roll 2 has the best views (2 and 5)
+        # the same views as the candidate's second pass
+        assert set(tpl.view_idx[sel1].tolist()) == {2, 5}
+        # rolled by the residual between the candidate's pose (rolled back to the query camera) and view 2
+        R0 = first["res"].R                                     # in the unrolled crop's camera = the query's
+        want = residual_roll_deg(tpl.view_R[2].double().numpy(), R0)
+        assert abs(want) > 1.0
+        turn = A1[:, :2] @ np.linalg.inv(A0[:, :2])
+        assert np.degrees(np.arctan2(turn[1, 0], turn[0, 0])) == pytest.approx(want, abs=1e-6)
+        # the exact matches of the rolled crop win, and their pose is rolled back to the query camera
+        assert res.ok and res.rotation_deg == pytest.approx(want)
+        assert rotation_angle_deg(res.R, R) < 0.5 and np.linalg.norm(res.t - t) < 0.01 * np.linalg.norm(t)
+        assert res.n_inliers == len(X) and len(res.candidates) == 2
+        assert res.candidates[1]["n_inliers"] < len(X)
+        assert "roll_refine" in res.timings
+
+    def test_off_runs_one_second_pass(self, model, monkeypatch):
+        _, X, R, t, uv, bbox, est = self._scene(model)
+        assert est.config.roll_refine is False
+        calls = self._fake_network(est, X, uv, monkeypatch)
+        res = est.estimate(np.zeros((240, 320, 3), np.uint8), K, bbox)
+        assert len(calls) == 1 and len(res.candidates) == 1 and "roll_refine" not in res.timings
+
+    @pytest.mark.parametrize("value", [1, "yes", None])
+    def test_bad_value(self, value):
+        with pytest.raises(TypeError, match="roll_refine"):
+            EstimatorConfig(roll_refine=value)
+
+
+def cv2_rodrigues(rvec):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(rvec, np.float64))[0]

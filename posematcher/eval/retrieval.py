@@ -1,0 +1,78 @@
+"""How well the estimator's retrieval stage finds the reference view and the roll of a query, before any pose:
+the recall figures of the retrieval designs' ablation (``docs/training.md``, "Retrieval").
+
+A candidate of :meth:`PoseEstimator.retrieve <posematcher.pose.PoseEstimator.retrieve>` (a query rotation and a
+template roll, with its best views) *finds the view* when its best view's optical axis is within ``view_deg`` of
+the query camera's (in the object frame; the roll does not enter), and *finds the view and the roll* when the
+residual roll between the ground-truth pose (in the candidate's rolled query camera) and that view is also within
+``roll_deg``: the roll left to the matches (``roll_refine`` takes it out).
+
+Example:
+    >>> import numpy as np
+    >>> from posematcher.data.geometry import rot_z
+    >>> R = np.eye(3)
+    >>> hit = candidate_hit(rot_z(10.0) @ R, 0.0, R)
+    >>> hit["view_deg"] < 1e-6, round(hit["roll_deg"], 6), hit["view"], hit["view_roll"]
+    (True, 10.0, True, True)
+"""
+from __future__ import annotations
+
+import statistics
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from ..data.geometry import rot_z
+
+__all__ = ["candidate_hit", "retrieval_recall"]
+
+
+def _axis_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle between two cameras' optical axes in the object frame (``R^T e_z``), degrees."""
+    a, b = R_a[2], R_b[2]                         # rows: the camera z axis in object coordinates
+    return float(np.degrees(np.arccos(np.clip(float(a @ b), -1.0, 1.0))))
+
+
+def candidate_hit(R_view, rotation_deg: float, R_gt, view_deg: float = 15.0, roll_deg: float = 22.5) -> dict:
+    """One candidate against the ground truth: ``{"view_deg", "roll_deg", "view", "view_roll"}`` -- the angle
+    between the optical axes of its best view (pose ``R_view [3, 3]``) and the query camera, the residual roll of
+    the ground-truth pose ``R_gt`` in the query camera rolled by ``rotation_deg`` against that view, and whether
+    each is within its threshold."""
+    from ..pose.estimator import residual_roll_deg
+
+    Rv = np.asarray(R_view, np.float64).reshape(3, 3)
+    Rg = rot_z(float(rotation_deg)) @ np.asarray(R_gt, np.float64).reshape(3, 3)
+    va = _axis_angle_deg(Rv, Rg)
+    ra = abs(residual_roll_deg(Rv, Rg))
+    return {"view_deg": va, "roll_deg": ra, "view": va < view_deg, "view_roll": va < view_deg and ra < roll_deg}
+
+
+def retrieval_recall(estimator, queries: Iterable[Sequence], view_deg: float = 15.0, roll_deg: float = 22.5) -> dict:
+    """The retrieval stage of ``estimator`` (a :class:`~posematcher.pose.PoseEstimator`) over ``queries``
+    (``(image, K, bbox, R_gt)`` tuples): the fraction of queries whose first candidate finds the view
+    (``top1_view``) and the view and the roll (``top1_view_roll``), the same for any candidate sent on to the
+    second pass (``any_view``, ``any_view_roll``), the median residual roll of the first candidate (degrees),
+    its median seconds, and ``n``."""
+    import time
+
+    n = 0
+    hits = {"top1_view": 0, "top1_view_roll": 0, "any_view": 0, "any_view_roll": 0}
+    rolls, secs = [], []
+    view_R = estimator.template.view_R.double().numpy()
+    for image, K, bbox, R_gt in queries:
+        t0 = time.perf_counter()
+        cands = estimator.retrieve(image, K, bbox)
+        secs.append(time.perf_counter() - t0)
+        if not cands:
+            raise ValueError("estimator: it ranks no candidates (no view retrieval); nothing to score")
+        hs = [candidate_hit(view_R[int(c["views"][0])], c["rotation_deg"], R_gt, view_deg, roll_deg) for c in cands]
+        n += 1
+        hits["top1_view"] += hs[0]["view"]
+        hits["top1_view_roll"] += hs[0]["view_roll"]
+        hits["any_view"] += any(h["view"] for h in hs)
+        hits["any_view_roll"] += any(h["view_roll"] for h in hs)
+        rolls.append(hs[0]["roll_deg"])
+    if n == 0:
+        raise ValueError("queries: expected at least one query")
+    return {**{k: v / n for k, v in hits.items()}, "median_residual_roll_deg": statistics.median(rolls),
+            "median_seconds": statistics.median(secs), "n": n, "view_deg": view_deg, "roll_deg": roll_deg}
