@@ -29,6 +29,7 @@ end (a quiet machine: about 0 at the start)::
 
     python bench/bm_pipeline.py --shipped data/hope_oneshot --obj-id 1 --threads 2 --queries 10 [--json FILE]
         [--templates DIR] [--pipelines default,rotation-grid] [--paths kernel,torch] [--set KEY=VALUE]
+        [--pipeline NAME=JSON ...]
 
 To time an installed wheel rather than the source tree, run a copy of ``bench/`` and ``tests/`` from outside the
 tree with the wheel's interpreter (``posematcher`` is then imported from its site-packages; the output names it).
@@ -162,7 +163,7 @@ STAGES = ("crop", "backbone", "retrieval_pass1", "io_layers", "matcher", "roll_r
 # The pipelines compared side by side (EstimatorConfig changes on top of the weights' recorded settings):
 # "default" is what `evaluate` runs with no flags; "rotation-grid" the search it replaced (3 query rotations x the
 # template's 8 rolls, no roll refinement).
-PIPELINES = {"default": {}, "rotation-grid": {"rotations": (0.0, 15.0, 30.0), "roll_refine": False}}
+PIPELINES = {"default": {}, "rotation-grid": {"rotations": (0.0, 15.0, 30.0), "roll_refine": (), "first_pass_layers": 0}}
 
 
 def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, pipelines: dict,
@@ -214,7 +215,7 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
             med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in STAGES}
             poses[path] = res
             c = est.config
-            print(f"| {name} | {path} | {threads} | {len(c.rotations)} | {'on' if c.roll_refine else 'off'} | "
+            print(f"| {name} | {path} | {threads} | {len(c.rotations)} | {','.join(f'{x:g}' for x in c.roll_refine) or 'off'} | "
                   + " | ".join(f"{med[k]:.1f}" for k in STAGES) + " |", flush=True)
             out.append({"pipeline": name, "path": path, "weights_id": wid, "threads": threads,
                         "points": tpl.num_points, "template_rotations": list(tpl.rotations),
@@ -270,6 +271,9 @@ if __name__ == "__main__":
                     help=f"--shipped: the pipelines side by side, of {sorted(PIPELINES)} (comma-separated)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="--shipped: one more pipeline, 'custom': the default with these estimator settings changed")
+    ap.add_argument("--pipeline", action="append", default=[], metavar="NAME=JSON",
+                    help="--shipped: one more pipeline NAME, the default with the EstimatorConfig changes of JSON "
+                         "(e.g. 'one-pass={\"rotations\": [0], \"roll_refine\": [0]}')")
     ap.add_argument("--paths", default="kernel,torch", help="--shipped: kernel, torch or both")
     a = ap.parse_args()
     if a.shipped:
@@ -282,6 +286,11 @@ if __name__ == "__main__":
         pipes = {n: PIPELINES[n] for n in a.pipelines.split(",") if n}
         if a.set:
             pipes["custom"] = dict(_setting(t) for t in a.set)
+        for text in a.pipeline:
+            import json
+
+            name, _, js = text.partition("=")
+            pipes[name] = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(js).items()}
         load = os.getloadavg()[0]
         print(f"CPU {cpu_model_name()} ({simd_level()}), kernels {CORE_ISA} from {Path(posematcher.__file__).parent}, "
               f"load average at the start {load:.2f}")

@@ -48,11 +48,16 @@ def machine() -> str:
 
     import torch
 
+    from pathlib import Path
+
+    import posematcher
+    from posematcher.ops import CORE_ISA
     from posematcher.ops.cpu import cpu_model_name, simd_level
 
     load = os.getloadavg()[0]
     return (f"{cpu_model_name()} ({simd_level()}), {os.cpu_count()} cores; {platform.system()} {platform.machine()}; Python "
-            f"{platform.python_version()}; torch {torch.__version__}; load average {load:.2f} at start")
+            f"{platform.python_version()}; torch {torch.__version__}; kernels {CORE_ISA} from "
+            f"{Path(posematcher.__file__).parent}; load average {load:.2f} at start")
 
 
 def main(argv=None) -> int:

@@ -352,10 +352,10 @@ def _estimator_flags(p) -> None:
     p.add_argument("--depth-calibration", type=float, default=None, metavar="S",
                    help="the final pose's translation multiplied by S, the weights' depth calibration (1: off; "
                         "default: the weights' setting)")
-    p.add_argument("--roll-refine", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--roll-refine", type=_angles_or_none, default=None, metavar="DEG,DEG,...|none",
                    help="with view retrieval and rotated template copies: the best pose's residual roll against its "
-                        "reference view taken out (the crop rolled by it, one more second pass; default: the "
-                        "weights' setting)")
+                        "reference view taken out, one rolled crop and second pass per offset from it (0: one at "
+                        "the residual; none: off; default: the weights' setting)")
     p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
                    help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
                         "(default: the weights' setting)")
@@ -382,6 +382,11 @@ def _angles(text: str) -> tuple[float, ...]:
     if not vals:
         raise argparse.ArgumentTypeError(f"expected at least one angle, got {text!r}")
     return vals
+
+
+def _angles_or_none(text: str) -> tuple[float, ...]:
+    """``none`` (an empty tuple: off) or comma-separated degrees."""
+    return () if text.strip().lower() == "none" else _angles(text)
 
 
 def _estimator_kw(args) -> dict:

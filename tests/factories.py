@@ -204,3 +204,26 @@ def load_script(name: str):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def count_core_calls(monkeypatch):
+    """Counts the calls into the compiled kernels from now on (``{function name: calls}``), by wrapping every
+    function of the loaded ``posematcher`` core module: a kernel-vs-torch comparison checks with it that the kernel
+    path really ran the kernels (a silent fallback would compare torch with torch)."""
+    import collections
+
+    from posematcher.ops._core import require_core
+
+    core = require_core()
+    counts: collections.Counter = collections.Counter()
+    for name in dir(core):
+        f = getattr(core, name)
+        if name.startswith("_") or isinstance(f, type) or not callable(f):
+            continue
+
+        def wrap(*a, _f=f, _n=name, **k):
+            counts[_n] += 1
+            return _f(*a, **k)
+
+        monkeypatch.setattr(core, name, wrap)
+    return counts

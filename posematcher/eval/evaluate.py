@@ -71,7 +71,7 @@ class EvalConfig:
     corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
     corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
     depth_calibration: float | None = None       # the final translation times this (EstimatorConfig; 1 = off)
-    roll_refine: bool | None = None              # the residual roll taken out from the pose (EstimatorConfig)
+    roll_refine: tuple[float, ...] | None = None  # rolled crops taking out the pose's residual roll (EstimatorConfig)
     grayscale: bool = False
     layer: str | None = None                # "io" | "onepose" | None (the network's config)
     crop_size: int | None = None
@@ -109,6 +109,8 @@ class EvalConfig:
                                check_angles(self.template_rotations, "template_rotations", distinct=True))
         if self.rotations is not None:
             object.__setattr__(self, "rotations", check_angles(self.rotations, "rotations"))
+        if self.roll_refine:
+            object.__setattr__(self, "roll_refine", check_angles(self.roll_refine, "roll_refine"))
         for name in ("template_points", "template_crop"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
@@ -317,7 +319,10 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     from tqdm import tqdm
 
     from ..data.bop import BopDataset
-    from ..ops import ModelIndex
+    import torch
+
+    from ..ops import CORE_ISA, ModelIndex
+    from ..ops.cpu import cpu_model_name
     from ..pose import PoseEstimator, ReferenceViews, SiftEstimator
     from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
     from ..pose.weights import load_model
@@ -467,7 +472,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
            "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
            "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),
-           "failure_reasons": _top_reasons(records)}
+           "failure_reasons": _top_reasons(records),
+           # the machine the seconds were measured on
+           "cpu": cpu_model_name(), "threads": torch.get_num_threads(), "kernels_isa": CORE_ISA}
     (out / "run.json").write_text(json.dumps(run, indent=1, default=str) + "\n")
     return summary
 

@@ -2,10 +2,10 @@
 the recall figures of the retrieval designs' ablation (``docs/training.md``, "Retrieval").
 
 A candidate of :meth:`PoseEstimator.retrieve <posematcher.pose.PoseEstimator.retrieve>` (a query rotation and a
-template roll, with its best views) *finds the view* when its best view's optical axis is within ``view_deg`` of
-the query camera's (in the object frame; the roll does not enter), and *finds the view and the roll* when the
-residual roll between the ground-truth pose (in the candidate's rolled query camera) and that view is also within
-``roll_deg``: the roll left to the matches (``roll_refine`` takes it out).
+template roll, with the views its second pass gets) *finds the view* when one of those views has its optical axis
+within ``view_deg`` of the query camera's (in the object frame; the roll does not enter), and *finds the view and
+the roll* when the residual roll between the ground-truth pose (in the candidate's rolled query camera) and such a
+view is also within ``roll_deg``: the roll left to the matches (``roll_refine`` takes it out).
 
 Example:
     >>> import numpy as np
@@ -47,11 +47,17 @@ def candidate_hit(R_view, rotation_deg: float, R_gt, view_deg: float = 15.0, rol
     return {"view_deg": va, "roll_deg": ra, "view": va < view_deg, "view_roll": va < view_deg and ra < roll_deg}
 
 
+def _best_hit(hits: list[dict]) -> dict:
+    """The hit of a candidate's views: one that finds the view and the roll, else one that finds the view, else the
+    nearest view."""
+    return min(hits, key=lambda h: (not h["view_roll"], not h["view"], h["view_deg"]))
+
+
 def retrieval_recall(estimator, queries: Iterable[Sequence], view_deg: float = 15.0, roll_deg: float = 22.5) -> dict:
     """The retrieval stage of ``estimator`` (a :class:`~posematcher.pose.PoseEstimator`) over ``queries``
     (``(image, K, bbox, R_gt)`` tuples): the fraction of queries whose first candidate finds the view
     (``top1_view``) and the view and the roll (``top1_view_roll``), the same for any candidate sent on to the
-    second pass (``any_view``, ``any_view_roll``), the median residual roll of the first candidate (degrees),
+    second pass (``any_view``, ``any_view_roll``), the median residual roll of the first candidate's matching view,
     its median seconds, and ``n``."""
     import time
 
@@ -65,7 +71,8 @@ def retrieval_recall(estimator, queries: Iterable[Sequence], view_deg: float = 1
         secs.append(time.perf_counter() - t0)
         if not cands:
             raise ValueError("estimator: it ranks no candidates (no view retrieval); nothing to score")
-        hs = [candidate_hit(view_R[int(c["views"][0])], c["rotation_deg"], R_gt, view_deg, roll_deg) for c in cands]
+        hs = [_best_hit([candidate_hit(view_R[int(v)], c["rotation_deg"], R_gt, view_deg, roll_deg)
+                         for v in c["views"]]) for c in cands]
         n += 1
         hits["top1_view"] += hs[0]["view"]
         hits["top1_view_roll"] += hs[0]["view_roll"]

@@ -172,11 +172,13 @@ class EstimatorConfig:
             ``refine="2d"``.
         corr_temperature: the softmax temperature of ``corr_window`` (> 0).
         roll_refine: with view retrieval and rotated copies in the template: after the candidates' PnP, the best
-            pose's residual roll against its candidate's best reference view (the in-plane angle of ``R_view R^T``)
-            is taken out -- the query crop rolled by it, the second pass run again on the same views, PnP -- and
-            the better of the two results (PnP inliers) kept: the roll comes from the correspondences instead of
-            a grid of query rotations (one first pass instead of one per rotation).  Residuals under 1 degree are
-            left alone.  False (default): off.
+            pose's residual roll against its candidate's best reference view (the in-plane angle of ``R_view R^T``,
+            :func:`residual_roll_deg`) is taken out -- for each offset here (degrees), the query crop rolled by
+            the residual plus the offset, the second pass run again on the same views, PnP -- and these results
+            compete with the candidates (PnP inliers; the two best are merged when they agree, ``merge_deg``):
+            the roll comes from the correspondences instead of a grid of query rotations (one first pass instead
+            of one per rotation).  ``()`` (default): off; ``(0,)``: one rolled crop; ``(0, 7.5)``: two, the second
+            a partner for the merge on another sampling of the image.  Residuals under 1 degree are left alone.
         depth_calibration: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
             weights' systematic depth bias, chosen on validation objects and recorded with the weights.  Scaling
             ``t`` moves the object along the rays through it: its projected centre stays, its image size changes
@@ -203,7 +205,7 @@ class EstimatorConfig:
     corr_window: int = 0
     corr_temperature: float = 0.1
     depth_calibration: float = 1.0
-    roll_refine: bool = False
+    roll_refine: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
@@ -251,8 +253,8 @@ class EstimatorConfig:
         if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
                 and 0 < self.corr_temperature < float("inf")):
             raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
-        if not isinstance(self.roll_refine, (bool, np.bool_)):
-            raise TypeError(f"roll_refine: expected a bool, got {self.roll_refine!r}")
+        object.__setattr__(self, "roll_refine", () if self.roll_refine == () else
+                           check_angles(self.roll_refine, "roll_refine"))
         d = self.depth_calibration
         if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (math.isfinite(d) and d > 0):
             raise ValueError(f"depth_calibration: expected a finite number > 0 (1: off), got {d!r}")
@@ -466,9 +468,9 @@ class PoseEstimator:
             j, roll = jobs[order[0]]
             extra = self._roll_refined(rgb, crop, Kc, A, first[j], roll, results[order[0]])
             tm["roll_refine"] = (time.perf_counter() - t0) * 1e3
-            if extra is not None:
-                results.append(extra)
-                jobs.append((j, roll))
+            if extra:
+                results += extra
+                jobs += [(j, roll)] * len(extra)
                 order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)
         best = dataclasses.replace(results[order[0]], candidates=tuple(_candidate(results[i]) for i in order))
         if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
@@ -535,22 +537,22 @@ class PoseEstimator:
         return first, [cands[i] for i in order.tolist()]
 
     def _roll_refined(self, rgb: np.ndarray, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None,
-                      roll: int | None, res: PoseResult) -> PoseResult | None:
+                      roll: int | None, res: PoseResult) -> list[PoseResult]:
         """``roll_refine``: the second pass, PnP and refinement again on the query crop rolled by the residual roll
         between ``res`` (a pose in the query camera) and the best reference view of ``roll`` in the first pass
-        ``pred1``, against the same views; None when the residual is under 1 degree.  The result is in the query
-        camera, its ``rotation_deg`` the roll applied."""
+        ``pred1`` plus each offset, against the same views; none when the residual is under 1 degree.  The
+        results are in the query camera, their ``rotation_deg`` the roll applied."""
         S = crop.shape[0]
-        scores = self.view_scores(pred1)
-        v = int(self._top_views(scores, 1, roll)[1][0])
+        v = int(self._top_views(self.view_scores(pred1), 1, roll)[1][0])
         deg = residual_roll_deg(self.template.view_R[v].double().numpy(), res.R)
         if abs(deg) < 1.0:
-            return None
-        crop_r, Kr, Ar, Rz = roll_crop(rgb, Kc, A, deg, (S, S))
+            return []
         sel = self.retrieve_points(pred1, self.config.retrieval_views, roll)
-        net = self._network(crop_r, Kr, Ar, None, roll, sel=sel)
-        out = self._pose(*net)
-        return _roll_back(out, Rz, deg)
+        out = []
+        for off in self.config.roll_refine:
+            crop_r, Kr, Ar, Rz = roll_crop(rgb, Kc, A, deg + off, (S, S))
+            out.append(_roll_back(self._pose(*self._network(crop_r, Kr, Ar, None, roll, sel=sel)), Rz, deg + off))
+        return out
 
     def _merge(self, best: PoseResult, other: PoseResult, K: np.ndarray, scale: float) -> PoseResult:
         """``best`` or, when ``other``'s pose agrees with it (``merge_deg``, ``merge_trans``), the PnP pose of the

@@ -57,7 +57,7 @@ INFERENCE_DEFAULTS: dict[str, Any] = {
     "corr_window": 0,            # EstimatorConfig.corr_window (0 = PnP on the coarse cell centres)
     "corr_temperature": 0.1,     # EstimatorConfig.corr_temperature
     "depth_calibration": 1.0,          # EstimatorConfig.depth_calibration (1 = no depth calibration)
-    "roll_refine": False,        # EstimatorConfig.roll_refine
+    "roll_refine": (),           # EstimatorConfig.roll_refine (() = off)
     "template_crop": 256,        # reference crop side (build_template's crop_size)
     "template_crop_pad": 1.2,    # build_template's crop_pad
     "template_points": 16384,    # build_template's max_points

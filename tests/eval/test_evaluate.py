@@ -30,7 +30,7 @@ class TestSift:
         validate_summary(s)
         assert s["method"] == "sift" and s["n_queries"] == 12 and set(s["objects"]) == {"1", "2"}
         assert s["objects"]["1"]["add_s_01d"] >= 0.8 and s["mean"]["add_s_01d"] >= 0.6
-        assert s["objects"]["1"]["proj_5px"] >= 0.6 and 0 < s["seconds_per_query"] < 10
+        assert s["objects"]["1"]["proj_5px"] >= 0.6 and s["seconds_per_query"] > 0      # a time is recorded (the bench times it)
 
     def test_outputs(self, sift_run, tiny_bop):
         for f in ("results.md", "results.csv", "queries.csv", "curves.csv", "run.json"):
@@ -51,6 +51,11 @@ class TestSift:
         assert len(viz) == 4 and all(p.read_bytes()[:8] == PNG for p in viz)
         run = json.loads((sift_run / "run.json").read_text())
         assert run["boxes"] == "detections_gt-jitter.json" and run["config"]["method"] == "sift"
+        # the machine the seconds were measured on
+        from posematcher.ops import CORE_ISA
+        from posematcher.ops.cpu import cpu_model_name
+
+        assert run["cpu"] == cpu_model_name() and run["threads"] >= 1 and run["kernels_isa"] == CORE_ISA
 
     def test_gt_boxes_and_object_subset(self, tiny_bop, tmp_path):
         s = evaluate(tiny_bop, tmp_path, EvalConfig(method="sift", objects="procedural/box2", detections="gt",

@@ -48,6 +48,15 @@ def test_recall_counts_the_first_and_any_candidate():
     assert r["any_view"] == pytest.approx(1.0) and r["any_view_roll"] == pytest.approx(2 / 3)
     with pytest.raises(ValueError, match="queries"):
         retrieval_recall(est, [])
+    # a candidate finds the view when any of its views does
+    calls = iter([[((2, 0), 0.0)]])
+
+    def retrieve2(image, K, bbox):
+        return [{"views": torch.tensor(list(v)), "rotation_deg": d, "score": 1.0, "roll": 0} for v, d in next(calls)]
+
+    est.retrieve = retrieve2
+    r = retrieval_recall(est, [(None, None, None, R)])
+    assert r["top1_view_roll"] == 1.0 and r["median_residual_roll_deg"] < 1e-6
 
 
 def test_estimator_retrieve_lists_what_the_second_pass_gets(monkeypatch):

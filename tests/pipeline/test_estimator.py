@@ -11,7 +11,7 @@ import torch
 from posematcher.data.geometry import rotation_angle_deg
 from posematcher.pose import EstimatorConfig, PoseEstimator, PoseResult, Template, build_template, zoom_crop
 from posematcher.pose import weights as W
-from tests.factories import plane_views, random_rotations, tiny_pose_model, tiny_model_config
+from tests.factories import count_core_calls, plane_views, random_rotations, tiny_pose_model, tiny_model_config
 
 K = np.array([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]])
 
@@ -130,9 +130,17 @@ class TestInjectedMatches:
         est.model = _Planted(kc, X)
         threads = []
         real = E.solve_pnp
+        main = threading.get_ident()
+        # in the two-thread run, the first two candidate PnPs wait for each other: they pass only if they run at
+        # the same time (sequential calls would time the barrier out and fail the run)
+        meet = {"barrier": None, "n": 0}
 
         def spy(*a, **k):
             threads.append(threading.get_ident())
+            b = meet["barrier"]
+            if b is not None and threading.get_ident() != main and meet["n"] < 2:
+                meet["n"] += 1
+                b.wait()
             return real(*a, **k)
 
         monkeypatch.setattr(E, "solve_pnp", spy)
@@ -140,13 +148,15 @@ class TestInjectedMatches:
         try:
             torch.set_num_threads(1)
             one = est.estimate(image, K, bbox)
-            assert len(set(threads)) == 1
+            assert set(threads) == {main}                                 # one thread: all in the caller's
             threads.clear()
             torch.set_num_threads(2)
+            meet["barrier"] = threading.Barrier(2, timeout=30)
             two = est.estimate(image, K, bbox)
         finally:
             torch.set_num_threads(n0)
-        assert len(set(threads)) >= 2 and len(threads) >= 4          # four candidates on two threads (+ a merge)
+        cand = [x for x in threads if x != main]                          # the merge's PnP runs in the caller's
+        assert len(cand) == 4 and len(set(cand)) == 2 and meet["n"] == 2  # four candidates on two worker threads
         assert one.ok and two.ok and one.rotation_deg == two.rotation_deg
         assert np.array_equal(one.R, two.R) and np.array_equal(one.t, two.t) and one.score == two.score
         assert np.array_equal(one.matches["inliers"], two.matches["inliers"])
@@ -406,8 +416,11 @@ class TestPrecision:
         monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
         monkeypatch.setattr(E, "MIN_MATCHES", 1)
         img = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        calls = count_core_calls(monkeypatch) if ops.HAS_CORE else None
         res = PoseEstimator(template, model=model, crop_size=128, precision="bf16").estimate(img, K)
         assert seen["backbone"] == {torch.bfloat16} and seen["ops"] == {torch.float32}
+        if calls is not None:       # the float32 inputs reached the C++ kernels, not a torch fallback
+            assert calls["dual_softmax_match"] == len(model.layers) and calls["io_attention_fwd"] > 0, dict(calls)
         assert res.ok and res.n_matches > 0 and np.isfinite(res.t).all() and not np.array_equal(res.t, t)
         assert np.isfinite(res.matches["conf"]).all()
         seen["backbone"].clear()
@@ -902,7 +915,7 @@ class TestRollRefine:
     def test_second_pass_on_the_crop_rolled_by_the_residual(self, model, monkeypatch):
         from posematcher.pose.estimator import residual_roll_deg
 
-        tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=True)
+        tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=(0.0,))
         calls = self._fake_network(est, X, uv, monkeypatch)
         first = {}
         real_pose = est._pose
@@ -935,14 +948,26 @@ class TestRollRefine:
 
     def test_off_runs_one_second_pass(self, model, monkeypatch):
         _, X, R, t, uv, bbox, est = self._scene(model)
-        assert est.config.roll_refine is False
+        assert est.config.roll_refine == ()
         calls = self._fake_network(est, X, uv, monkeypatch)
         res = est.estimate(np.zeros((240, 320, 3), np.uint8), K, bbox)
         assert len(calls) == 1 and len(res.candidates) == 1 and "roll_refine" not in res.timings
 
-    @pytest.mark.parametrize("value", [1, "yes", None])
+    def test_offsets_give_one_rolled_crop_each(self, model, monkeypatch):
+        from posematcher.pose.estimator import residual_roll_deg
+
+        tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=(0.0, 7.5))
+        calls = self._fake_network(est, X, uv, monkeypatch)
+        res = est.estimate(np.zeros((240, 320, 3), np.uint8), K, bbox)
+        assert len(calls) == 3 and len(res.candidates) == 3
+        A0 = calls[0][0]
+        turns = [np.degrees(np.arctan2(*(a[:, :2] @ np.linalg.inv(A0[:, :2]))[[1, 0], 0])) for a, _, _ in calls[1:]]
+        assert turns[1] - turns[0] == pytest.approx(7.5, abs=1e-6)
+        assert sorted(c["rotation_deg"] for c in res.candidates)[1:] == pytest.approx(sorted(turns))
+
+    @pytest.mark.parametrize("value", [1.0, ("a",), (float("nan"),)])
     def test_bad_value(self, value):
-        with pytest.raises(TypeError, match="roll_refine"):
+        with pytest.raises((TypeError, ValueError), match="roll_refine"):
             EstimatorConfig(roll_refine=value)
 
 
