@@ -94,12 +94,17 @@ class TestAugmentations:
         uv, _ = project(pts, R, t, K)
         uvc, _ = project(pts, R, t, Kc)
         assert np.abs(apply_affine(A, uv) - uvc).max() < 1e-9 and np.allclose(crop_K(K, A), Kc)
-        # a pixel of the crop shows the image pixel that the affine maps there
-        u, v = 40, 30
-        src = apply_affine(np.linalg.inv(np.vstack([A, [0, 0, 1]]))[:2], np.array([[u, v]]))[0]
-        ui, vi = int(round(src[0])), int(round(src[1]))
-        if abs(src[0] - ui) < 1e-6 and abs(src[1] - vi) < 1e-6:
-            assert (crop[v, u] == img[vi, ui]).all()
+        # each crop pixel shows the image bilinearly sampled where the inverse affine maps it (OpenCV's warp
+        # quantises the weights to 1/32: within 2 grey levels on this noise image)
+        Ai = np.linalg.inv(np.vstack([A, [0, 0, 1]]))[:2]
+        for u, v in ((40, 30), (0, 0), (127, 95), (77, 12)):
+            x, y = apply_affine(Ai, np.array([[u, v]], np.float64))[0]
+            x0, y0 = int(np.floor(x)), int(np.floor(y))
+            fx, fy = x - x0, y - y0
+            f = img.astype(np.float64)
+            want = ((1 - fx) * (1 - fy) * f[y0, x0] + fx * (1 - fy) * f[y0, x0 + 1]
+                    + (1 - fx) * fy * f[y0 + 1, x0] + fx * fy * f[y0 + 1, x0 + 1])
+            assert np.abs(crop[v, u].astype(np.float64) - want).max() <= 2.0, (u, v, crop[v, u], want)
 
     def test_dzi_box_is_random_but_bounded(self):
         rng = np.random.default_rng(0)

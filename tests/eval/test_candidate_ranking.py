@@ -60,7 +60,8 @@ def test_end_to_end(tiny_bop, tiny_weights, tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert res["queries"] == len(per_query) == s["n_queries"]
     assert res["cpu"] and res["weights_id"].startswith("sha256:")
-    assert res["success"]["default"] == round(sum(o["add_s_01d"] * o["n"] for o in s["objects"].values()) / 100)
+    # summary rates are fractions: rate x n is the count of successes
+    assert res["success"]["default"] == round(sum(o["add_s_01d"] * o["n"] for o in s["objects"].values()))
     assert res["success"]["oracle"] >= max(res["success"][k] for k in ("top1", "support"))
     assert "oracle" in capsys.readouterr().out
 

@@ -95,13 +95,15 @@ class TestPoseMatcherLoss:
         assert len(out["layer_conf"]) == n_pruned and n_pruned >= 1
         lc = out["layer_conf"][0]
         M = batch["template_pts3d"].shape[1] * batch["template_pts3d"].shape[2]
-        want = focal_loss(lc["conf_matrix"], coarse_targets(batch["gt_match"], lc["kept_idx"], lc["kept_mask"], M),
-                          lc["kept_mask"][:, None, :].expand_as(lc["conf_matrix"]))
+        # Lp: the mean over the pruned layers of each one's focal loss on its own kept points
+        want = torch.stack([focal_loss(c["conf_matrix"], coarse_targets(batch["gt_match"], c["kept_idx"],
+                                                                        c["kept_mask"], M),
+                                       c["kept_mask"][:, None, :].expand_as(c["conf_matrix"]))
+                            for c in out["layer_conf"]]).mean()
         off = PoseMatcherLoss()(out, batch)
         on = PoseMatcherLoss(LossConfig(prune_weight=2.0))(out, batch)
         assert off["loss_p"] == 0 and on["loss_p"] > 0
-        if n_pruned == 1:
-            torch.testing.assert_close(on["loss_p"], want.detach())
+        torch.testing.assert_close(on["loss_p"], want.detach())
         torch.testing.assert_close(on["loss"].detach(), off["loss"].detach() + 2.0 * on["loss_p"])
         # the pruned layer's score gets a gradient from Lp alone
         model.zero_grad()

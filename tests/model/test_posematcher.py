@@ -7,7 +7,8 @@ from posematcher.model import PoseMatcher, PoseMatcherConfig, build_model
 from posematcher.grid import cell_centres
 from posematcher.ops import num_kept
 from posematcher.train import PoseMatcherLoss
-from tests.factories import model_batch, tiny_model_config
+from tests.conftest import requires_core
+from tests.factories import count_core_calls, model_batch, tiny_model_config
 from tests.tolerance import assert_close_scaled
 
 
@@ -358,8 +359,9 @@ class TestSyntheticCorrespondence:
 
 
 class TestKernelSwitch:
+    @requires_core
     @pytest.mark.parametrize("train", [True, False])
-    def test_same_outputs_and_grads(self, train):
+    def test_same_outputs_and_grads(self, train, monkeypatch):
         a = tiny()
         b = build_model(tiny_model_config(), use_kernels=False)
         b.load_state_dict(a.state_dict())
@@ -369,7 +371,16 @@ class TestKernelSwitch:
         batch = model_batch(B=2)
         a.train(train)
         b.train(train)
-        oa, ob = a(batch), b(batch)
+        calls = count_core_calls(monkeypatch)
+        ob = b(batch)
+        assert not calls, f"the torch path called the kernels: {dict(calls)}"
+        oa = a(batch)
+        # the kernel path ran the kernels: the IO-Layers' attention, and at inference the matcher and the pruning
+        assert calls["io_attention_fwd"] > 0, dict(calls)
+        if not train:
+            # every matcher call went to the kernel: each pruned layer's score and the final matching
+            L = len(a.layers)
+            assert calls["dual_softmax_match"] == L and calls["topk_prune"] == L - 1, dict(calls)
         for k, v in tensors_of(oa).items():
             torch.testing.assert_close(ob[k], v, atol=1e-4, rtol=1e-4, msg=k)
         if train:
@@ -509,14 +520,20 @@ class TestObjectCache:
         assert_close_scaled(b_i, a_i)
         assert_close_scaled(b_o[mask], a_o[mask])
 
-    def test_kernel_and_torch_caches_agree(self):
+    @requires_core
+    def test_kernel_and_torch_caches_agree(self, monkeypatch):
         a = tiny().eval()
         b = build_model(tiny_model_config(), use_kernels=False).eval()
         b.load_state_dict(a.state_dict())
         data = precomputed(a, model_batch(B=2, p_valid=0.7))
+        calls = count_core_calls(monkeypatch)
         with torch.inference_mode():
-            oa = a({**data, "obj_cache": a.encode_object(data)})
             ob = b({**data, "obj_cache": b.encode_object(data)})
+            assert not calls, dict(calls)
+            oa = a({**data, "obj_cache": a.encode_object(data)})
+        L = len(a.layers)
+        assert calls["dual_softmax_match"] == L and calls["io_attention_fwd"] + calls["linear_attention_fwd"] > 0, \
+            dict(calls)
         for k, v in tensors_of(oa).items():
             torch.testing.assert_close(ob[k], v, atol=1e-4, rtol=1e-4, msg=k)
 

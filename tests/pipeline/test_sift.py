@@ -22,7 +22,8 @@ class TestSift:
         v = views[2]
         res = est.estimate(v.rgb, v.K, mask_to_box(v.mask))
         assert res.ok and res.reason is None and res.n_matches >= 20
-        assert rotation_angle_deg(res.R, v.R) < 1.0 and np.abs(res.t - v.t).max() < 10.0
+        # measured: 0.09-0.35 degrees and 0.28-0.47 mm over the four views at 500 mm (10 mm is the ADD threshold)
+        assert rotation_angle_deg(res.R, v.R) < 0.5 and np.abs(res.t - v.t).max() < 1.5
         assert res.matches["template_idx"].shape == (res.n_matches,) and 0 < res.score <= 1
 
     def test_blank_query_is_a_reason(self, views):

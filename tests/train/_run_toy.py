@@ -1,6 +1,9 @@
 """Subprocess driver of the trainer on the toy problem (tests/train/test_resume_kill.py, test_ddp.py).
 
-    python tests/train/_run_toy.py CONFIG_JSON [--resume] [--sleep S] [--n N] [--dropout P]
+    python tests/train/_run_toy.py CONFIG_JSON [--resume] [--sleep S] [--n N] [--dropout P] [--kill-at-loss K]
+
+``--kill-at-loss K``: the process SIGKILLs itself inside its K-th loss computation of this session (mid-step,
+after the checkpoints of the steps before it): a kill at a known point, without timing.
 
 Trains, then every rank writes its parameters to ``RUN_DIR/params_rank{R}.safetensors`` and the sample
 indices it trained on (this session) to ``RUN_DIR/indices_rank{R}.txt``.
@@ -25,6 +28,7 @@ ap.add_argument("--resume", action="store_true")
 ap.add_argument("--sleep", type=float, default=0.0)
 ap.add_argument("--n", type=int, default=32)
 ap.add_argument("--dropout", type=float, default=0.1)
+ap.add_argument("--kill-at-loss", type=int, default=0)
 a = ap.parse_args()
 cfg = TrainConfig.from_json(Path(a.config))
 info = init_distributed(cfg.device)
@@ -34,6 +38,11 @@ seen = []
 
 def loss(pred, batch):
     seen.extend(int(i) for i in batch["index"])
+    if a.kill_at_loss and len(seen) // cfg.batch_size >= a.kill_at_loss:
+        import signal
+
+        sys.stdout.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
     return toy_loss(pred, batch)
 
 

@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -28,33 +27,23 @@ def _env():
 
 class TestSigkillResume:
     def test_sigkill_mid_epoch_then_resume(self, tmp_path):
-        # 2 epochs x 16 steps, a checkpoint every 4 steps; ~0.1 s per step in the child (sleep in __getitem__)
+        # 2 epochs x 16 steps, a checkpoint every 4 steps
         cfg = TrainConfig(model="toy", out=str(tmp_path / "run"), epochs=2, batch_size=4, progress=False, threads=1,
                           ckpt_every=4, keep_last=2, val_every=1, seed=3)
         (tmp_path / "run").mkdir()
         cfg_file = tmp_path / "cfg.json"
         cfg.to_json(cfg_file)
-        cmd = [sys.executable, str(SCRIPT), str(cfg_file), "--n", "64", "--sleep", "0.025"]
-        proc = subprocess.Popen(cmd + ["--resume"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        cmd = [sys.executable, str(SCRIPT), str(cfg_file), "--n", "64"]
         log = tmp_path / "run" / "log.csv"
-        deadline = time.monotonic() + 60
-        try:
-            while time.monotonic() < deadline and proc.poll() is None:
-                rows = read_csv(log)
-                if rows and int(rows[-1]["step"]) >= 6:
-                    break
-                time.sleep(0.02)
-            assert proc.poll() is None, proc.communicate()
-            proc.send_signal(signal.SIGKILL)
-        finally:
-            proc.wait(timeout=30)
-            proc.stdout.close(), proc.stderr.close()
-        assert proc.returncode == -signal.SIGKILL
+        # the child kills itself inside its 8th training step of epoch 0, after the checkpoint of step 4: no timing
+        proc = subprocess.run(cmd + ["--resume", "--kill-at-loss", "8"], env=_env(), capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == -signal.SIGKILL, proc.stderr[-800:]
         killed_at = int(read_csv(log)[-1]["step"])
         ckpts = [s for s, _ in list_checkpoints(tmp_path / "run" / "checkpoints")]
         assert 6 <= killed_at < 16 and ckpts and max(ckpts) % 4 == 0 and max(ckpts) <= killed_at  # mid-epoch 0
 
-        out = subprocess.run(cmd + ["--resume"], env=_env(), capture_output=True, text=True, timeout=120)
+        out = subprocess.run(cmd + ["--resume"], env=_env(), capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr
         assert "done 32" in out.stdout
 
