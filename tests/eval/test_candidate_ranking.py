@@ -60,8 +60,15 @@ def test_end_to_end(tiny_bop, tiny_weights, tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert res["queries"] == len(per_query) == s["n_queries"]
     assert res["cpu"] and res["weights_id"].startswith("sha256:")
-    # summary rates are fractions: rate x n is the count of successes
+    # summary rates are fractions: rate x n is the count of successes; and query for query, evaluate's own
+    # successes (queries.csv: err_add under 0.1 d) are the script's "default"
     assert res["success"]["default"] == round(sum(o["add_s_01d"] * o["n"] for o in s["objects"].values()))
+    import csv
+
+    info = json.loads((tiny_bop / "models" / "models_info.json").read_text())
+    ok = {(int(r["scene_id"]), int(r["im_id"])): r["err_add"] not in ("", "nan") and
+          float(r["err_add"]) < 0.1 * info[r["obj_id"]]["diameter"] for r in csv.DictReader(open(out / "queries.csv"))}
+    assert [q["default"] for q in per_query] == [ok[(q["scene_id"], q["im_id"])] for q in per_query]
     assert res["success"]["oracle"] >= max(res["success"][k] for k in ("top1", "support"))
     assert "oracle" in capsys.readouterr().out
 
