@@ -45,3 +45,58 @@ def test_a_changed_figure_is_caught(tmp_path, monkeypatch):
         else 0.0
     monkeypatch.setattr(mod, "load", lambda n: s if n == name else json.loads((mod.RESULTS / n / "summary.json").read_text()))
     assert mod.render(text, {"t": spec}) != text
+
+
+# ---- every kept result folder is cited, every cited one exists ---------------------------------------------
+from pathlib import Path  # noqa: E402
+import fnmatch  # noqa: E402
+import re  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+CITING = ("README.md", "CHANGELOG.md", "bench/README.md", "posematcher/weights/README.md", "train_runs/README.md")
+NOT_RESULTS = {"tables.json"}          # the results tables' spec (scripts/results_tables.py), not a result
+
+
+def _docs_text() -> str:
+    files = [ROOT / f for f in CITING] + sorted((ROOT / "docs").glob("*.md"))
+    return "\n".join(p.read_text() for p in files if p.is_file())
+
+
+def _expand(pattern: str) -> list[str]:
+    """``a{b,c}d*`` -> the glob patterns ``abd*``, ``acd*``."""
+    m = re.search(r"\{([^{}]*)\}", pattern)
+    if not m:
+        return [pattern]
+    return [q for alt in m.group(1).split(",") for q in _expand(pattern[:m.start()] + alt + pattern[m.end():])]
+
+
+def _citations(text: str) -> list[str]:
+    """The ``docs/results/...`` paths the docs name (the first path component: a folder or file of it)."""
+    out = []
+    for tok in re.findall(r"docs/results/([\w.\-*{},]+)", text):
+        out.append(tok.split("/")[0].rstrip(".,"))
+    return out
+
+
+def test_every_kept_result_is_cited_and_every_citation_exists():
+    text = _docs_text()
+    kept = sorted(p.name for p in RESULTS.iterdir() if p.name not in NOT_RESULTS)
+    cites = _citations(text)
+    # a pattern names a group of folders (``val12_rolls*_sub3``); ``docs/results/*/run.json`` names them all, not one
+    patterns = [q for c in cites if any(ch in c for ch in "*{") for q in _expand(c) if len(q.replace("*", "")) >= 3]
+    # names written with braces outside a docs/results/ path (``pruning_recall_s6_run{A,B}_1386.json``)
+    braced = [q for b in re.findall(r"[\w.\-]*\{[\w,.\-]+\}[\w.\-]*", text) for q in _expand(b)]
+    missing = sorted({c for c in cites if not any(ch in c for ch in "*{") and c and not (RESULTS / c).exists()})
+    assert not missing, f"docs cite result folders that are not in docs/results/: {missing}"
+    for p in patterns:
+        assert any(fnmatch.fnmatch(k, p) for k in kept), f"docs cite docs/results/{p}, which matches nothing"
+    uncited = [k for k in kept if not re.search(r"(?<![\w-])" + re.escape(k) + r"(?![\w-])", text)
+               and not any(fnmatch.fnmatch(k, p) for p in patterns) and k not in braced]
+    assert not uncited, f"result files no document cites (remove them; the history keeps them): {uncited}"
+
+
+def test_the_citation_check_catches_both_kinds(tmp_path):
+    assert _expand("pruning_recall_s10_{xfpd,xf}.json") == ["pruning_recall_s10_xfpd.json", "pruning_recall_s10_xf.json"]
+    assert _citations("see `docs/results/hope13_default/` and docs/results/val12_rolls*_sub3/.") == \
+        ["hope13_default", "val12_rolls*_sub3"]
