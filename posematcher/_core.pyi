@@ -1,4 +1,6 @@
-"""Type stubs of the compiled extension ``posematcher._core`` (csrc/bindings.cpp).
+"""Type stubs of the compiled extension ``posematcher._core`` (csrc/bindings.cpp), and of its builds per x86-64
+level, ``posematcher._core_baseline``, ``_core_avx2`` and ``_core_avx512``: the same functions
+(``posematcher.ops._core`` loads one).
 
 Arrays are NumPy arrays, C-contiguous, one floating dtype per call (float32 or float64, set by the first tensor
 argument); masks are bool arrays (True = valid) or None.  Bad arguments raise TypeError / ValueError naming the
@@ -10,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 has_openmp: bool
+isa: str  # "native" (-march=native), "baseline", "avx2" or "avx512": the build's instruction-set level
 
 # ---- pose_metrics ----
 # Arrays: NumPy float32 or float64 (one dtype per call), C-contiguous, finite; results float64.
