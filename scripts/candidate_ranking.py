@@ -78,27 +78,25 @@ def analyse(records: list[dict], bop: Path, calibration: float, deg: float, tran
             split: str = "test") -> list[dict]:
     """Per query (``evaluate`` records with ``candidates``): obj_id, candidates' inliers, rotations and
     correctness, and each ranking's correctness."""
-    from posematcher.eval.evaluate import _metrics_dataset
-    from posematcher.eval.metrics import model_points_for_metrics
-    from posematcher.ops import ModelIndex
+    from posematcher.eval.metrics import is_success, metrics_dataset, metrics_index
 
-    mds = _metrics_dataset(bop, split)
+    mds = metrics_dataset(bop, split)
     index: dict = {}
     out = []
     for r in records:
         sid, im, oid, k = int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]), int(r["gt_idx"])
         if oid not in index:
-            index[oid] = ModelIndex(model_points_for_metrics(mds.load_model(oid).vertices))
+            index[oid] = metrics_index(mds.load_model(oid).vertices)
         _, Rg, tg = mds.gts(sid, im)[k]
-        lim = 0.1 * float(r["diameter"])
+        diameter = float(r["diameter"])
         cands = [c for c in r.get("candidates", []) if c["R"] is not None]
         ok = []
         for c in cands:
             e = index[oid].add_or_adds(np.asarray(c["R"], float)[None], calibration * np.asarray(c["t"], float)[None],
                                        np.asarray(Rg, float)[None], np.asarray(tg, float).reshape(1, 3),
                                        bool(r["symmetric"]))[0]
-            ok.append(bool(e < lim))
-        default_ok = r["R"] is not None and float(r["err_add"]) < lim
+            ok.append(is_success(e, diameter))
+        default_ok = r["R"] is not None and is_success(float(r["err_add"]), diameter)
         out.append({"scene_id": sid, "im_id": im, "obj_id": oid,
                     "candidates": [{"n_inliers": int(c["n_inliers"]), "rotation_deg": float(c["rotation_deg"]),
                                     "correct": g} for c, g in zip(cands, ok)],

@@ -42,10 +42,8 @@ def _grid(text: str) -> list[float]:
 def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -> dict:
     """``{"eval", "bop", "queries", "success": {str(s): n}, "won": {...}, "lost": {...}}`` over ``scales`` and 1
     (won and lost: against 1).  ValueError when the run's poses were already calibrated."""
-    from posematcher.eval.evaluate import _metrics_dataset
-    from posematcher.eval.metrics import model_points_for_metrics
+    from posematcher.eval.metrics import is_success, metrics_dataset, metrics_index
     from posematcher.eval.report import read_bop_results
-    from posematcher.ops import ModelIndex
 
     run = json.loads((eval_dir / "run.json").read_text())
     cal = run["config"].get("depth_calibration")
@@ -58,7 +56,7 @@ def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -
         raise ValueError(f"eval_dir: expected one BOP results CSV (*-{split}.csv) in {eval_dir}, found "
                          f"{[f.name for f in files]}")
     est = {(r["scene_id"], r["im_id"], r["obj_id"]): (r["R"], r["t"]) for r in read_bop_results(files[0])}
-    mds = _metrics_dataset(bop, split)
+    mds = metrics_dataset(bop, split)
     sym = set(mds.symmetric_obj_ids)
     rows = list(csv.DictReader((eval_dir / "queries.csv").open()))
     ok = {s: np.zeros(len(rows), bool) for s in scales}
@@ -68,7 +66,7 @@ def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -
         if (sid, im, oid) not in est:
             continue                                   # no pose: a failure at every factor
         if oid not in index:
-            index[oid] = ModelIndex(model_points_for_metrics(mds.load_model(oid).vertices))
+            index[oid] = metrics_index(mds.load_model(oid).vertices)
         Rg, tg = next((R, t) for o, R, t in mds.gts(sid, im) if o == oid)   # one instance an image (one-shot)
         Re, te = est[(sid, im, oid)]
         k = len(scales)
@@ -76,7 +74,7 @@ def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -
                                      np.repeat(np.asarray(Rg, float)[None], k, 0),
                                      np.repeat(np.asarray(tg, float).reshape(1, 3), k, 0), oid in sym)
         for s, e in zip(scales, add):
-            ok[s][i] = e < 0.1 * mds.diameter(oid)
+            ok[s][i] = is_success(e, mds.diameter(oid))
     base = ok[1.0]
     return {"eval": str(eval_dir), "bop": str(bop), "queries": len(rows),
             "success": {str(s): int(ok[s].sum()) for s in scales},

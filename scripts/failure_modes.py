@@ -32,6 +32,8 @@ def _est(eval_dir: Path) -> dict:
 
 
 def analyse(eval_dir: Path, bop: Path, split: str = "test", rot_deg: float = 10.0) -> dict:
+    from posematcher.eval.metrics import is_success
+
     est = _est(eval_dir)
     info = json.loads((bop / "models" / "models_info.json").read_text())
     gts: dict = {}
@@ -59,7 +61,7 @@ def analyse(eval_dir: Path, bop: Path, split: str = "test", rot_deg: float = 10.
         axis = np.real(v[:, np.argmin(np.abs(w - 1))])
         rec = {"query": [sid, im, oid], "rot_deg": ang, "depth_rel": along / float(np.linalg.norm(tg)),
                "across_mm": across, "axis_dot_ray": abs(float(axis @ ray))}
-        if float(r["err_add"]) < 0.1 * d:
+        if is_success(float(r["err_add"]), d):
             ok_depth.append(rec["depth_rel"])
             continue
         n_fail += 1

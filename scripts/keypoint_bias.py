@@ -60,9 +60,8 @@ def main(argv=None) -> int:
 
     from posematcher.data.bop import BopDataset
     from posematcher.data.geometry import project
-    from posematcher.eval.evaluate import EvalConfig, _box, _detection_source, _metrics_dataset
-    from posematcher.eval.metrics import model_points_for_metrics
-    from posematcher.ops import ModelIndex
+    from posematcher.eval.evaluate import EvalConfig, _box, _detection_source
+    from posematcher.eval.metrics import metrics_dataset, metrics_index
     from posematcher.ops.cpu import cpu_model_name
     from posematcher.pose import PoseEstimator
     from scripts._templates import cached_template
@@ -79,7 +78,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     bop = Path(a.bop)
     model, wid = load_model(a.weights)
-    test, ref, mds = BopDataset(bop, split="test"), BopDataset(bop, split="train"), _metrics_dataset(bop, "test")
+    test, ref, mds = BopDataset(bop, split="test"), BopDataset(bop, split="train"), metrics_dataset(bop, "test")
     _, dets = _detection_source(bop, EvalConfig())
     sym = set(mds.symmetric_obj_ids)
     queries = []
@@ -87,7 +86,7 @@ def main(argv=None) -> int:
         tpl = cached_template(a.templates, ref, oid, model, wid)
         est = PoseEstimator(tpl, model=model, depth_calibration=1.0)   # the raw PnP poses: the bias measured here
         d = mds.diameter(oid)
-        index = ModelIndex(model_points_for_metrics(mds.load_model(oid).vertices))
+        index = metrics_index(mds.load_model(oid).vertices)
         for inst in [i for i in test.instances() if i.obj_id == oid][: a.max_queries]:
             rgb = test.read_rgb(inst.scene_id, inst.im_id)
             res = est.estimate(rgb, inst.K, bbox=_box(test, dets, inst.scene_id, inst.im_id, oid, inst.gt_idx))

@@ -202,16 +202,6 @@ def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
     return out
 
 
-def _metrics_dataset(root: str | Path, split: str):
-    """The split read with the models the metrics use: ``models_eval/`` when the dataset has one (as bop_toolkit:
-    the evaluation meshes, their ``models_info.json`` diameters and symmetries), else ``models/``."""
-    from ..data.bop import BopDataset
-
-    root = Path(root)
-    models = "models_eval" if (root / "models_eval" / "models_info.json").is_file() else "models"
-    return BopDataset(root, split=split, models=models)
-
-
 def _detection_source(root: Path, cfg: EvalConfig) -> tuple[str, dict | None]:
     from ..data.bop import load_detections
 
@@ -321,20 +311,20 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     from ..data.bop import BopDataset
     import torch
 
-    from ..ops import CORE_ISA, ModelIndex
+    from ..ops import CORE_ISA
     from ..ops.cpu import cpu_model_name
     from ..pose import PoseEstimator, ReferenceViews, SiftEstimator
     from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
     from ..pose.weights import load_model
     from . import report
-    from .metrics import model_points_for_metrics, pose_errors, rates, summary_dict
+    from .metrics import metrics_dataset, metrics_index, model_points_for_metrics, pose_errors, rates, summary_dict
     from .viz import draw_estimate, save_png
 
     cfg = cfg or EvalConfig()
     log = log or (lambda s: None)
     root = Path(bop_dir)
     ds = BopDataset(root, split=cfg.split)
-    mds = _metrics_dataset(root, cfg.split)      # diameters, symmetries and meshes of the metrics
+    mds = metrics_dataset(root, cfg.split)      # diameters, symmetries and meshes of the metrics
     ref_ds = BopDataset(root, split=cfg.ref_split)
     obj_ids = parse_objects(cfg.objects, ds) if cfg.objects is not None else None
     queries = _queries(ds, None if obj_ids is None else set(obj_ids))
@@ -387,8 +377,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
             diameter = mds.diameter(oid)
             diameters[oid] = diameter
             mdl = mds.load_model(oid)
-            index = ModelIndex(model_points_for_metrics(mdl.vertices),
-                               backend="auto" if cfg.use_kernels else "torch")
+            index = metrics_index(mdl.vertices, "auto" if cfg.use_kernels else "torch")
             proj_pts = model_points_for_metrics(mdl.vertices, 5000)
             symmetric = oid in sym_ids
             t0 = time.perf_counter()

@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 __all__ = ["RATES", "pose_errors", "rates", "summary_dict", "validate_summary", "TRANS_THRESHOLDS_MM",
-           "ADD_THRESHOLDS", "model_points_for_metrics"]
+           "ADD_THRESHOLDS", "model_points_for_metrics", "metrics_dataset", "metrics_index", "is_success"]
 
 RATES = ("add_s_01d", "proj_5px", "cm5deg5")
 TRANS_THRESHOLDS_MM = np.linspace(0.0, 100.0, 51)     # the translation-accuracy curve (refinement figure)
@@ -36,6 +36,38 @@ def model_points_for_metrics(vertices: np.ndarray, max_points: int = 20000, seed
     if len(v) > max_points:
         v = v[np.sort(np.random.default_rng(seed).choice(len(v), max_points, replace=False))]
     return v
+
+
+def metrics_dataset(root, split: str):
+    """A BOP split read with the models the metrics use: ``models_eval/`` when the dataset has one (as the BOP
+    toolkit does: the evaluation meshes, their ``models_info.json`` diameters and symmetries), else ``models/``.
+    What ``posematcher evaluate`` scores with, for any script that scores poses the same way."""
+    from pathlib import Path
+
+    from ..data.bop import BopDataset
+
+    root = Path(root)
+    models = "models_eval" if (root / "models_eval" / "models_info.json").is_file() else "models"
+    return BopDataset(root, split=split, models=models)
+
+
+def metrics_index(vertices: np.ndarray, backend: str = "auto"):
+    """The :class:`posematcher.ops.ModelIndex` ``posematcher evaluate`` scores ADD / ADD-S with: over
+    :func:`model_points_for_metrics` of the model's ``vertices`` (``backend``: ``"auto"`` the kernels, ``"torch"``)."""
+    from ..ops import ModelIndex
+
+    return ModelIndex(model_points_for_metrics(vertices), backend=backend)
+
+
+def is_success(err_add: float, diameter: float) -> bool:
+    """The ADD(-S)@0.1d test of one query: an error (mm) under a tenth of the object's diameter (NaN: no pose, a
+    failure), as :func:`rates`' ``add_s_01d``.
+
+    Example:
+        >>> is_success(9.9, 100.0), is_success(10.0, 100.0), is_success(float("nan"), 100.0)
+        (True, False, False)
+    """
+    return bool(err_add < 0.1 * diameter)
 
 
 def pose_errors(index, symmetric: bool, R_est: np.ndarray | None, t_est: np.ndarray | None, R_gt: np.ndarray,

@@ -72,8 +72,8 @@ def test_end_to_end(tiny_bop, tiny_weights, tmp_path, capsys):
     assert res["success"]["oracle"] >= max(res["success"][k] for k in ("top1", "support"))
     assert "oracle" in capsys.readouterr().out
 
-    from posematcher.eval.evaluate import _metrics_dataset
-    mds = _metrics_dataset(tiny_bop, "test")
+    from posematcher.eval.metrics import metrics_dataset
+    mds = metrics_dataset(tiny_bop, "test")
     q = per_query[0]
     _, Rg, tg = mds.gts(q["scene_id"], q["im_id"])[0]
     rec = {"scene_id": q["scene_id"], "im_id": q["im_id"], "obj_id": q["obj_id"], "gt_idx": 0, "R": Rg,

@@ -36,9 +36,9 @@ def _eval_dir(tmp_path, bop, factors, depth_calibration=1.0):
 
 def test_scaled_translations_are_rescored(tiny_bop, tmp_path):
     mod = load_script("depth_calibration_sweep")
-    from posematcher.eval.evaluate import _metrics_dataset
+    from posematcher.eval.metrics import metrics_dataset
 
-    d = _metrics_dataset(tiny_bop, "test").diameter(1)
+    d = metrics_dataset(tiny_bop, "test").diameter(1)
     # two poses >= 0.3 d too deep (one factor, at least 0.3 d at the nearer query), one exact, one missing
     _, dist = _eval_dir(tmp_path / "probe", tiny_bop, [1.0, 1.0, 1.0])
     f = 1.0 + 0.3 * d / min(dist[:2])
