@@ -14,7 +14,23 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["cell_centres", "coarse_cell_centres"]
+__all__ = ["COARSE_STRIDE", "check_crop_size", "cell_centres", "coarse_cell_centres"]
+
+COARSE_STRIDE = 8       # pixels per coarse cell: the backbone's 1/8 map
+
+
+def check_crop_size(value, name: str = "crop_size") -> int:
+    """``value`` if it is a crop side the network takes (an int, a positive multiple of :data:`COARSE_STRIDE`),
+    else a ValueError naming ``name``: the one check of every crop size (query crop, template crop, training crop).
+
+    Example:
+        >>> check_crop_size(320)
+        320
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < COARSE_STRIDE \
+            or value % COARSE_STRIDE:
+        raise ValueError(f"{name}: expected a positive multiple of {COARSE_STRIDE} (the coarse stride), got {value!r}")
+    return int(value)
 
 
 def cell_centres(hc: int, wc: int, stride: int, device=None, dtype=torch.float32) -> torch.Tensor:

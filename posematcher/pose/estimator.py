@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from ..data.geometry import apply_affine, check_angles, check_K
+from ..grid import check_crop_size
 from ..data.three_view import crop_view, dzi_box, roll_crop
 from .pnp import MIN_MATCHES, ROBUST_PX, solve_pnp
 from .template import Template
@@ -208,9 +209,7 @@ class EstimatorConfig:
     roll_refine: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        if isinstance(self.crop_size, bool) or not isinstance(self.crop_size, int) or self.crop_size < 8 \
-                or self.crop_size % 8:
-            raise ValueError(f"crop_size: expected a positive multiple of 8, got {self.crop_size!r}")
+        check_crop_size(self.crop_size, "crop_size")
         if not self.crop_pad > 0:
             raise ValueError(f"crop_pad: expected > 0, got {self.crop_pad!r}")
         if not self.reproj_px > 0:

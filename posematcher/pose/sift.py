@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data.geometry import apply_affine, backproject, check_K, to_object
+from ..grid import check_crop_size
 from .estimator import PoseResult, zoom_crop
 from .pnp import MIN_MATCHES, solve_pnp
 from .views import ReferenceViews, check_rgb
@@ -50,8 +51,7 @@ class SiftConfig:
             raise ValueError(f"k: expected >= 2 neighbours, got {self.k!r}")
         if not self.reproj_px > 0:
             raise ValueError(f"reproj_px: expected > 0, got {self.reproj_px!r}")
-        if self.crop_size < 8 or self.crop_size % 8:
-            raise ValueError(f"crop_size: expected a positive multiple of 8, got {self.crop_size!r}")
+        check_crop_size(self.crop_size, "crop_size")
 
 
 class SiftEstimator:

@@ -41,6 +41,7 @@ import torch
 
 from ..data.geometry import apply_affine, backproject, check_angles, rot_z, to_object
 from ..data.three_view import crop_view, dzi_box, mask_to_box, roll_crop
+from ..grid import check_crop_size
 from .views import ReferenceViews, View, select_views_fps
 
 __all__ = ["Template", "build_template", "sample_keypoints", "farthest_point_sampling_2d", "TEMPLATE_VERSION",
@@ -289,8 +290,7 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         raise ValueError(f"max_points: expected an int >= 1, got {max_points!r}")
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling: expected one of {SAMPLINGS}, got {sampling!r}")
-    if isinstance(crop_size, bool) or not isinstance(crop_size, int) or crop_size < 8 or crop_size % 8:
-        raise ValueError(f"crop_size: expected a positive multiple of 8, got {crop_size!r}")
+    check_crop_size(crop_size, "crop_size")
     if not crop_pad > 0:
         raise ValueError(f"crop_pad: expected > 0, got {crop_pad!r}")
     rots = check_angles(rotations, "rotations", distinct=True)

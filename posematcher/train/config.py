@@ -25,6 +25,7 @@ from typing import Any
 
 __all__ = ["TrainConfig", "PRESETS", "PRECISIONS", "RESUME_MUTABLE"]
 
+from ..grid import check_crop_size
 from ..ops.cpu import PRECISIONS
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -172,9 +173,7 @@ class TrainConfig:
         for name in ("max_steps", "seed", "num_workers", "threads", "ckpt_every", "val_every", "val_max_samples",
                      "extra_templates"):
             _int(name, getattr(self, name), 0)
-        _int("crop", self.crop, 8)
-        if self.crop % 8:
-            raise ValueError(f"crop: expected a multiple of 8 (the coarse stride), got {self.crop}")
+        check_crop_size(self.crop, "crop")
         _float("lr", self.lr, 0.0, lo_open=True)
         _float("weight_decay", self.weight_decay, 0.0)
         _float("warmup", self.warmup, 0.0, 1.0)
