@@ -161,9 +161,11 @@ STAGES = ("crop", "backbone", "retrieval_pass1", "io_layers", "matcher", "roll_r
           "total")
 
 # The pipelines compared side by side (EstimatorConfig changes on top of the weights' recorded settings):
-# "default" is what `evaluate` runs with no flags; "rotation-grid" the search it replaced (3 query rotations x the
-# template's 8 rolls, no roll refinement).
-PIPELINES = {"default": {}, "rotation-grid": {"rotations": (0.0, 15.0, 30.0), "roll_refine": (), "first_pass_layers": 0}}
+# "default" is what `evaluate` runs with no flags; "rotation-grid" the search by 3 query rotations x the template's 8
+# rolls (the default's settings, spelled out); "one-pass" one query rotation, a one-layer first pass and the roll
+# taken from the pose (docs/pipeline.md, "Retrieval designs").
+PIPELINES = {"default": {}, "rotation-grid": {"rotations": (0.0, 15.0, 30.0), "roll_refine": (), "first_pass_layers": 0},
+             "one-pass": {"rotations": (0.0,), "roll_refine": (0.0,), "first_pass_layers": 1}}
 
 
 def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str | None, pipelines: dict,
@@ -267,7 +269,7 @@ if __name__ == "__main__":
     ap.add_argument("--json", default=None, metavar="FILE", help="--shipped: also write the rows and the CPU here")
     ap.add_argument("--weights", default=None, metavar="FILE",
                     help="--shipped: time this weights file instead of the default one (e.g. an earlier default)")
-    ap.add_argument("--pipelines", default="default,rotation-grid",
+    ap.add_argument("--pipelines", default="default,one-pass",
                     help=f"--shipped: the pipelines side by side, of {sorted(PIPELINES)} (comma-separated)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="--shipped: one more pipeline, 'custom': the default with these estimator settings changed")
@@ -283,6 +285,9 @@ if __name__ == "__main__":
         from posematcher.ops import CORE_ISA
         from posematcher.ops.cpu import cpu_model_name, simd_level
 
+        bad = [n for n in a.pipelines.split(",") if n and n not in PIPELINES]
+        if bad:
+            raise SystemExit(f"--pipelines: unknown {bad} (expected some of {sorted(PIPELINES)})")
         pipes = {n: PIPELINES[n] for n in a.pipelines.split(",") if n}
         if a.set:
             pipes["custom"] = dict(_setting(t) for t in a.set)

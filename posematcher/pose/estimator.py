@@ -76,7 +76,8 @@ class PoseResult:
         n_matches: the network's 2D-3D matches.
         matches: ``kpts2d [K, 2]`` (full-image pixels), ``pts3d [K, 3]`` (object frame, mm), ``conf [K]``,
             ``inliers [K]`` bool, ``template_idx [K]`` (-1 where not a template point, e.g. SIFT).
-        timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``).
+        timings: milliseconds per stage (``crop``, ``model``, ``pnp``, ``refine``, ``total``; with view retrieval
+            also ``retrieval_pass1``, the first passes, part of ``model``; with ``roll_refine``, ``roll_refine``).
         reason: None on success, else why there is no pose.
         R_init, t_init: the pose before 3D refinement and the ``depth_calibration`` correction (equal to ``R, t`` when
             both are off).
