@@ -2,7 +2,7 @@
 
     python tests/train/_run_toy.py CONFIG_JSON [--resume] [--sleep S] [--n N] [--dropout P] [--kill-at-loss K]
 
-``--kill-at-loss K``: the process SIGKILLs itself inside its K-th loss computation of this session (mid-step,
+``--kill-at-loss K``: the process SIGKILLs itself inside its K-th loss computation (counted from its start; mid-step,
 after the checkpoints of the steps before it): a kill at a known point, without timing.
 
 Trains, then every rank writes its parameters to ``RUN_DIR/params_rank{R}.safetensors`` and the sample
