@@ -4,8 +4,8 @@ lights and detections, every background pixel (depth 0) replaced by a ``Backgrou
 (fractal noise, patterns, solid colours; no texture image of any package). The reference split and the models are
 symlinks to the source's, so cached templates of the source serve the copy once their ``source.dataset`` names it.
 
-Session 6 used it to bound what the shipped weights gained from having seen the LIBERO texture images (also the
-HOPE benchmark's query backgrounds) in their training backgrounds (docs/training.md, "Session 6").
+It bounds what a network gained from having seen the LIBERO texture images (also the HOPE benchmark's query
+backgrounds) in its training backgrounds (docs/training.md).
 
     python scripts/swap_backgrounds.py SRC_BENCHMARK OUT [--seed 7]
 """

@@ -3,7 +3,7 @@
 
     python scripts/train_curves.py [--window N] RUN_LOG:LABEL:COL,COL ...
 
-e.g. (docs/training.md, "Session 6"):
+e.g. (docs/training.md):
 
     python scripts/train_curves.py --window 345 train_runs/s6A/log_every10.csv:A:loss_c,loss_p \\
         train_runs/s6B/log_every10.csv:B:loss_c posematcher/weights/cpu_small.log_every100.csv:shipped:loss_c

@@ -24,7 +24,7 @@ __all__ = ["PnPResult", "solve_pnp", "MIN_MATCHES", "ROBUST_PX"]
 
 MIN_MATCHES = 4
 # The network's matches (coarse cell centres): the final robust refinement's Huber scale, pixels (chosen on the
-# validation benchmark; docs/training.md, "Session 7").
+# validation benchmark; docs/training.md).
 ROBUST_PX = 4.0
 
 
@@ -54,7 +54,7 @@ def solve_pnp(kpts2d, pts3d, K, reproj_px: float = 8.0, iterations: int = 1000, 
             errors (scale ``robust_px`` pixels) over the matches within ``robust_span * reproj_px`` of it, so
             that matches just past the inlier threshold still count, down-weighted (0: off).  The refined pose
             is kept when it is finite, in front of the camera and has ``min_inliers`` inliers, even if fewer than
-            the unrefined one (the choice validated in docs/training.md, "Session 7").
+            the unrefined one (the choice validated on the validation benchmark, docs/training.md).
 
     Returns:
         :class:`PnPResult`; failures (fewer than 4 finite matches, RANSAC finding no consensus, a pose behind

@@ -10,13 +10,10 @@ import pytest
 from posematcher.pose import weights as W
 
 # ADD(-S)@0.1d on the 8 queries below, measured on a 2-core AMD EPYC: the default cpu_xfeat_ft weights with their
-# recorded settings 1.0 (8 of 8: session 10's weights with session 13's depth calibration, with session 11's 3 query
-# rotations and with session 9's
-# settings, session 9's and session 8's weights, 2026-12-18); the previous
-# default cpu_small 1.0 with session 7's settings and 0.875 before them (session 4's 12 query rotations without
-# template copies 1.0, session 3's 8 hypotheses 0.75); cpu_small with one rotation and no template copies (settings
-# lost) 0.375; random weights 0 (no match reaches the threshold).  The floor, 4 of 8, leaves room for BLAS/CPU
-# differences and still fails when the settings are dropped.
+# recorded settings 1.0 (8 of 8; also with the earlier recorded settings and with the earlier cpu_xfeat_ft runs'
+# weights); cpu_small 1.0 with its recorded settings and 0.75-0.875 with earlier ones; cpu_small with one rotation
+# and no template copies (settings lost) 0.375; random weights 0 (no match reaches the threshold).  The floor, 4 of
+# 8, leaves room for BLAS/CPU differences and still fails when the settings are dropped.
 FLOOR = 0.5
 
 
