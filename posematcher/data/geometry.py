@@ -20,7 +20,8 @@ import numpy as np
 __all__ = [
     "check_K", "check_pose", "check_points", "project", "backproject", "to_object", "fibonacci_sphere", "look_at",
     "rot_z", "rotation_angle_deg", "pairwise_rotation_angles_deg", "random_rotation", "axis_angle", "crop_K",
-    "crop_affine", "apply_affine", "compose_affine", "inplane_rotation", "check_angles",
+    "crop_affine", "apply_affine", "compose_affine", "inplane_rotation", "check_angles", "residual_roll_deg",
+    "view_angle_deg",
 ]
 
 
@@ -165,6 +166,33 @@ def pairwise_rotation_angles_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     """Geodesic angles [A, B] (degrees) between rotations ``Ra`` [A, 3, 3] and ``Rb`` [B, 3, 3]."""
     tr = np.einsum("aij,bij->ab", np.asarray(Ra, np.float64), np.asarray(Rb, np.float64))
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def residual_roll_deg(R_view, R) -> float:
+    """The roll about the optical axis, degrees, that best turns the pose ``R`` towards the reference view's pose
+    ``R_view`` (both object-to-camera ``[3, 3]``): the angle of the z-rotation closest to ``R_view R^T`` (exact
+    when the two views differ by a roll only).  Rolling the query camera by it (:func:`~posematcher.data.three_view.roll_crop`) leaves the
+    object at the reference view's in-plane orientation.
+
+    Example:
+        >>> round(residual_roll_deg(rot_z(30.0) @ rot_z(-5.0), rot_z(-5.0)), 6)
+        30.0
+    """
+    M = np.asarray(R_view, np.float64).reshape(3, 3) @ np.asarray(R, np.float64).reshape(3, 3).T
+    return float(np.degrees(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])))
+
+
+def view_angle_deg(R_a, R_b) -> float:
+    """Angle, degrees, between the optical axes of two cameras looking at an object (object-to-camera rotations
+    ``[3, 3]``), in the object frame: how far apart the two viewpoints are, whatever their rolls.
+
+    Example:
+        >>> round(view_angle_deg(rot_z(40.0), np.eye(3)), 6)
+        0.0
+    """
+    a = np.asarray(R_a, np.float64).reshape(3, 3)[2]      # the camera's z axis in object coordinates
+    b = np.asarray(R_b, np.float64).reshape(3, 3)[2]
+    return float(np.degrees(np.arccos(np.clip(float(a @ b), -1.0, 1.0))))
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

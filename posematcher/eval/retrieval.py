@@ -22,15 +22,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from ..data.geometry import rot_z
+from ..data.geometry import residual_roll_deg, rot_z, view_angle_deg
 
 __all__ = ["candidate_hit", "retrieval_recall"]
-
-
-def _axis_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle between two cameras' optical axes in the object frame (``R^T e_z``), degrees."""
-    a, b = R_a[2], R_b[2]                         # rows: the camera z axis in object coordinates
-    return float(np.degrees(np.arccos(np.clip(float(a @ b), -1.0, 1.0))))
 
 
 def candidate_hit(R_view, rotation_deg: float, R_gt, view_deg: float = 15.0, roll_deg: float = 22.5) -> dict:
@@ -38,11 +32,9 @@ def candidate_hit(R_view, rotation_deg: float, R_gt, view_deg: float = 15.0, rol
     between the optical axes of its best view (pose ``R_view [3, 3]``) and the query camera, the residual roll of
     the ground-truth pose ``R_gt`` in the query camera rolled by ``rotation_deg`` against that view, and whether
     each is within its threshold."""
-    from ..pose.estimator import residual_roll_deg
-
     Rv = np.asarray(R_view, np.float64).reshape(3, 3)
     Rg = rot_z(float(rotation_deg)) @ np.asarray(R_gt, np.float64).reshape(3, 3)
-    va = _axis_angle_deg(Rv, Rg)
+    va = view_angle_deg(Rv, Rg)
     ra = abs(residual_roll_deg(Rv, Rg))
     return {"view_deg": va, "roll_deg": ra, "view": va < view_deg, "view_roll": va < view_deg and ra < roll_deg}
 

@@ -45,7 +45,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, check_angles, check_K
+from ..data.geometry import apply_affine, check_angles, check_K, residual_roll_deg
 from ..grid import check_crop_size
 from ..data.three_view import crop_view, dzi_box, roll_crop
 from .pnp import MIN_MATCHES, ROBUST_PX, solve_pnp
@@ -175,7 +175,7 @@ class EstimatorConfig:
         corr_temperature: the softmax temperature of ``corr_window`` (> 0).
         roll_refine: with view retrieval and rotated copies in the template: after the candidates' PnP, the best
             pose's residual roll against its candidate's best reference view (the in-plane angle of ``R_view R^T``,
-            :func:`residual_roll_deg`) is taken out -- for each offset here (degrees), the query crop rolled by
+            :func:`~posematcher.data.geometry.residual_roll_deg`) is taken out -- for each offset here (degrees), the query crop rolled by
             the residual plus the offset, the second pass run again on the same views, PnP -- and these results
             compete with the candidates (PnP inliers; the two best are merged when they agree, ``merge_deg``):
             the roll comes from the correspondences instead of a grid of query rotations (one first pass instead
@@ -318,21 +318,6 @@ def poses_agree(R_a, t_a, R_b, t_b, max_deg: float, max_trans: float) -> bool:
                 np.linalg.norm(t_b - t_a) < max_trans * np.linalg.norm(t_a))
 
 
-def residual_roll_deg(R_view, R) -> float:
-    """The roll about the optical axis, degrees, that best turns the pose ``R`` towards the reference view's pose
-    ``R_view`` (both object-to-camera ``[3, 3]``): the angle of the z-rotation closest to ``R_view R^T`` (exact
-    when the two views differ by a roll only).  Rolling the query camera by it (:func:`roll_crop`) leaves the
-    object at the reference view's in-plane orientation.
-
-    Example:
-        >>> from posematcher.data.geometry import rot_z
-        >>> round(residual_roll_deg(rot_z(30.0) @ rot_z(-5.0), rot_z(-5.0)), 6)
-        30.0
-    """
-    M = np.asarray(R_view, np.float64).reshape(3, 3) @ np.asarray(R, np.float64).reshape(3, 3).T
-    return float(np.degrees(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])))
-
-
 def _candidate(res: PoseResult) -> dict:
     """A candidate's entry in ``PoseResult.candidates``."""
     return {"R": None if res.R is None else np.asarray(res.R, np.float64).copy(),
@@ -432,13 +417,13 @@ class PoseEstimator:
         K = check_K(K)
         cfg = self.config
         tm: dict[str, float] = {}
-        crop, Kc, A, hyps = self._hypotheses(rgb, K, bbox, tm)
+        _, Kc, A, hyps = self._hypotheses(rgb, K, bbox, tm)
         first: list = [None] * len(hyps)
         # (query hypothesis, template roll): the candidates of the second pass; roll None = any view
         jobs: list[tuple[int, int | None]] = [(j, None) for j in range(len(hyps))]
         if self._ranks_candidates(len(hyps)):
             t0 = time.perf_counter()
-            first, ranked = self._retrieve(hyps)
+            first, scores, ranked = self._retrieve(hyps)
             jobs = sorted((j, r) for _, j, r in ranked)
             tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
         # the network of every candidate, then their PnPs: side by side on the torch threads (OpenCV and NumPy
@@ -466,7 +451,7 @@ class PoseEstimator:
         if cfg.roll_refine and self._retrieval and self._n_rolls > 1 and results[order[0]].ok:
             t0 = time.perf_counter()
             j, roll = jobs[order[0]]
-            extra = self._roll_refined(rgb, crop, Kc, A, first[j], roll, results[order[0]])
+            extra = self._roll_refined(rgb, Kc, A, scores[j], roll, results[order[0]])
             tm["roll_refine"] = (time.perf_counter() - t0) * 1e3
             if extra:
                 results += extra
@@ -494,10 +479,10 @@ class PoseEstimator:
         _, _, _, hyps = self._hypotheses(rgb, check_K(K), bbox, {})
         if not self._ranks_candidates(len(hyps)):
             return []
-        first, ranked = self._retrieve(hyps)
+        _, scores, ranked = self._retrieve(hyps)
         k = self.config.retrieval_views
         return [{"score": float(sc), "rotation_deg": hyps[j][0], "roll": r,
-                 "views": self._top_views(self.view_scores(first[j]), k, r)[1]} for sc, j, r in ranked]
+                 "views": self._top_views(scores[j], k, r)[1]} for sc, j, r in ranked]
 
     def _hypotheses(self, rgb: np.ndarray, K: np.ndarray, bbox, tm: dict) -> tuple:
         """``(crop, K_crop, A, hyps)``: the box zoom-in and, per query rotation of ``rotations``, ``(degrees, crop,
@@ -524,30 +509,32 @@ class PoseEstimator:
         """Whether a first pass ranks (query rotation, roll) candidates before the second pass."""
         return self._retrieval and (self._n_candidates(n_hyps) < n_hyps or self._n_rolls > 1)
 
-    def _retrieve(self, hyps: list) -> tuple[list, list]:
+    def _retrieve(self, hyps: list) -> tuple[list, list, list]:
         """The first pass of every hypothesis and the ``n`` best (query rotation, roll) candidates by retrieval
         score (the summed score of the ``retrieval_views`` best views of one roll; ``rotation_candidates``):
-        ``(first passes, [(score, hypothesis index, roll), ...] best first)``."""
+        ``(first passes, their view_scores, [(score, hypothesis index, roll), ...] best first)``."""
         k = self.config.retrieval_views
-        first, cands = [], []
+        first, scores, cands = [], [], []
         for j, h in enumerate(hyps):
             first.append(self._first_pass(h[1]))
-            cands += [(score, j, r) for score, r in self.roll_scores(self.view_scores(first[j]), k)]
+            scores.append(self.view_scores(first[j]))
+            cands += [(score, j, r) for score, r in self.roll_scores(scores[j], k)]
         order = np.argsort(-np.asarray([c[0] for c in cands]), kind="stable")[:self._n_candidates(len(hyps))]
-        return first, [cands[i] for i in order.tolist()]
+        return first, scores, [cands[i] for i in order.tolist()]
 
-    def _roll_refined(self, rgb: np.ndarray, crop: np.ndarray, Kc: np.ndarray, A: np.ndarray, pred1: dict | None,
+    def _roll_refined(self, rgb: np.ndarray, Kc: np.ndarray, A: np.ndarray, scores: torch.Tensor,
                       roll: int | None, res: PoseResult) -> list[PoseResult]:
-        """``roll_refine``: the second pass, PnP and refinement again on the query crop rolled by the residual roll
-        between ``res`` (a pose in the query camera) and the best reference view of ``roll`` in the first pass
-        ``pred1`` plus each offset, against the same views; none when the residual is under 1 degree.  The
-        results are in the query camera, their ``rotation_deg`` the roll applied."""
-        S = crop.shape[0]
-        v = int(self._top_views(self.view_scores(pred1), 1, roll)[1][0])
-        deg = residual_roll_deg(self.template.view_R[v].double().numpy(), res.R)
+        """``roll_refine``: the second pass, PnP and refinement again on the query crop (``K_crop``, image -> crop
+        ``A``) rolled by the residual roll between ``res`` (a pose in the query camera) and the best reference view
+        of ``roll`` by its first pass's :meth:`view_scores` ``scores``, plus each offset, against the same views
+        (the ``retrieval_views`` best of that roll); none when the residual is under 1 degree.  The results are in
+        the query camera, their ``rotation_deg`` the roll applied."""
+        S = self.config.crop_size
+        top = self._top_views(scores, self.config.retrieval_views, roll)[1]       # best first
+        deg = residual_roll_deg(self.template.view_R[int(top[0])].double().numpy(), res.R)
         if abs(deg) < 1.0:
             return []
-        sel = self.retrieve_points(pred1, self.config.retrieval_views, roll)
+        sel = self._view_points(top)
         out = []
         for off in self.config.roll_refine:
             crop_r, Kr, Ar, Rz = roll_crop(rgb, Kc, A, deg + off, (S, S))
@@ -676,8 +663,11 @@ class PoseEstimator:
     def retrieve_points(self, pred: dict, k: int, roll: int | None = None) -> torch.Tensor:
         """int64 indices (ascending) of the template points of the ``k`` views with the best
         :meth:`view_scores` (``roll``: among the views of that rotated copy of the template only)."""
-        top = self._top_views(self.view_scores(pred), k, roll)[1]
-        return torch.nonzero(torch.isin(self.template.view_idx, top)).flatten()
+        return self._view_points(self._top_views(self.view_scores(pred), k, roll)[1])
+
+    def _view_points(self, views: torch.Tensor) -> torch.Tensor:
+        """int64 indices (ascending) of the template points of ``views``."""
+        return torch.nonzero(torch.isin(self.template.view_idx, views)).flatten()
 
     def roll_scores(self, scores: torch.Tensor, k: int) -> list[tuple[float, int | None]]:
         """``(score, roll)`` of each candidate of one query rotation: the summed :meth:`view_scores` ``scores`` of

@@ -870,7 +870,7 @@ class TestRollRefine:
 
     def test_residual_roll_of_pure_rolls_and_tilted_views(self):
         from posematcher.data.geometry import rot_z
-        from posematcher.pose.estimator import residual_roll_deg
+        from posematcher.data.geometry import residual_roll_deg
 
         R = random_rotations(1, 7)[0]
         for deg in (-170.0, -22.5, 0.0, 7.5, 90.0, 179.0):
@@ -913,7 +913,7 @@ class TestRollRefine:
         return calls
 
     def test_second_pass_on_the_crop_rolled_by_the_residual(self, model, monkeypatch):
-        from posematcher.pose.estimator import residual_roll_deg
+        from posematcher.data.geometry import residual_roll_deg
 
         tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=(0.0,))
         calls = self._fake_network(est, X, uv, monkeypatch)
@@ -954,7 +954,7 @@ class TestRollRefine:
         assert len(calls) == 1 and len(res.candidates) == 1 and "roll_refine" not in res.timings
 
     def test_offsets_give_one_rolled_crop_each(self, model, monkeypatch):
-        from posematcher.pose.estimator import residual_roll_deg
+        from posematcher.data.geometry import residual_roll_deg
 
         tpl, X, R, t, uv, bbox, est = self._scene(model, roll_refine=(0.0, 7.5))
         calls = self._fake_network(est, X, uv, monkeypatch)
