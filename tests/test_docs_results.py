@@ -83,9 +83,10 @@ def test_every_kept_result_is_cited_and_every_citation_exists():
     text = _docs_text()
     kept = sorted(p.name for p in RESULTS.iterdir() if p.name not in NOT_RESULTS)
     cites = _citations(text)
-    # a pattern names a group of folders (``val12_rolls*_sub3``); ``docs/results/*/run.json`` names them all, not one
+    # a pattern names a group of folders (``val_xfpd_dc1_rolls*_first3``); ``docs/results/*/run.json`` names them
+    # all, not one
     patterns = [q for c in cites if any(ch in c for ch in "*{") for q in _expand(c) if len(q.replace("*", "")) >= 3]
-    # names written with braces outside a docs/results/ path (``pruning_recall_s6_run{A,B}_1386.json``)
+    # names written with braces outside a docs/results/ path (``pruning_recall_{xfpd,xfp,xf}.json``)
     braced = [q for b in re.findall(r"[\w.\-]*\{[\w,.\-]+\}[\w.\-]*", text) for q in _expand(b)]
     missing = sorted({c for c in cites if not any(ch in c for ch in "*{") and c and not (RESULTS / c).exists()})
     assert not missing, f"docs cite result folders that are not in docs/results/: {missing}"
@@ -97,6 +98,6 @@ def test_every_kept_result_is_cited_and_every_citation_exists():
 
 
 def test_the_citation_check_catches_both_kinds(tmp_path):
-    assert _expand("pruning_recall_s10_{xfpd,xf}.json") == ["pruning_recall_s10_xfpd.json", "pruning_recall_s10_xf.json"]
-    assert _citations("see `docs/results/hope13_default/` and docs/results/val12_rolls*_sub3/.") == \
-        ["hope13_default", "val12_rolls*_sub3"]
+    assert _expand("pruning_recall_{xfpd,xf}.json") == ["pruning_recall_xfpd.json", "pruning_recall_xf.json"]
+    assert _citations("see `docs/results/hope_xfpd/` and docs/results/val_xfpd_dc1_rolls*_first3/.") == \
+        ["hope_xfpd", "val_xfpd_dc1_rolls*_first3"]
