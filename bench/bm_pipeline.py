@@ -186,16 +186,15 @@ def _shipped(bop: str, obj_id: int, threads: int, queries: int, templates: str |
     from posematcher.data.bop import BopDataset
     from posematcher.eval.evaluate import EvalConfig, template_for
     from posematcher.pose import PoseEstimator, ReferenceViews
-    from posematcher.pose.weights import inference_settings, load_model
+    from posematcher.pose.weights import load_model
 
     torch.set_num_threads(threads)
     model, wid = load_model(weights)
-    cfg = EvalConfig().resolved(model)
+    tcfg = EvalConfig().template_config(model)
     tp = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
     if tp is not None:
         tp.parent.mkdir(parents=True, exist_ok=True)
-    tpl = template_for(ReferenceViews.from_bop(bop, obj_id, "train"), tp, cfg, model, wid,
-                       inference_settings(model)["template_crop_pad"])
+    tpl = template_for(ReferenceViews.from_bop(bop, obj_id, "train"), tp, tcfg, model, wid)
     test = BopDataset(bop, split="test")
     insts = [i for i in test.instances() if i.obj_id == obj_id][:queries]
     data = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib)) for i in insts]

@@ -6,7 +6,7 @@ SIFT baseline), ``train``, ``eval``.  ``posematcher.Template``, ``posematcher.Po
 ``posematcher.PoseResult`` are imported lazily.  Importing posematcher sets no global torch flags.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 _LAZY = {"Template": "pose", "PoseEstimator": "pose", "PoseResult": "pose", "build_template": "pose",
          "ReferenceViews": "pose", "SiftEstimator": "pose"}

@@ -3,7 +3,8 @@
 Subcommands: demo, render, make-benchmark, train, train-summary, build-template, estimate, evaluate, bench.  To add one: write
 ``add_<name>(sub)`` that registers its parser with ``set_defaults(func=run)``, ``run(args) -> int``, and append
 it to ``SUBCOMMANDS``.  ``train`` and ``train-summary`` are registered by ``posematcher.train.cli``.
-Import heavy modules inside ``run`` so ``posematcher --help`` stays fast.
+Import heavy modules inside ``run``.  The settings flags are generated from
+:mod:`posematcher.pose.config` (:func:`add_config_flags`).
 
 Errors (CONVENTIONS.md): bad input prints one line on stderr and exits with code 2, without a traceback; an
 internal error (a bug) keeps its traceback.  Bad input is a usage error (argparse), an :class:`InputError` (the
@@ -17,12 +18,15 @@ traceback.  ``posematcher --debug COMMAND ...`` (or ``COMMAND ... --debug``) sho
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import dis
 import json
 import os
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
+
+from .pose.config import EstimatorConfig, TemplateConfig
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS", "InputError", "is_input_error"]
 
@@ -237,16 +241,12 @@ def add_demo(sub) -> None:
                                                    "initialisation with a notice)")
     p.add_argument("--refs", type=int, default=60, help="reference views (default 60)")
     p.add_argument("--queries", type=int, default=12, help="query views (default 12)")
-    p.add_argument("--points", type=int, default=None, help="template points (default: the weights' setting)")
     p.add_argument("--size", type=_size, default=(320, 240), help="render WIDTHxHEIGHT (default 320x240)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--retrieval-views", type=int, default=None,
-                   help="second pass on the K best reference views' points (0 = the paper's single pass; default: "
-                        "the weights' setting)")
+    p.add_argument("--seed", type=int, default=0, help="the rendering's seed (views, lights)")
     p.add_argument("--match-threshold", type=float, default=None,
                    help="coarse match confidence threshold (default: the weights' setting)")
-    p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
-                   help="refinement after PnP (default: the weights' setting)")
+    add_config_flags(p, EstimatorConfig, "est_")
+    add_config_flags(p, TemplateConfig, "tpl_")
     p.add_argument("--no-sift", action="store_true", help="skip the SIFT baseline")
     p.add_argument("--no-kernels", action="store_true", help="pure-torch reference ops")
     p.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -259,9 +259,10 @@ def _run_demo(args) -> int:
 
     _threads(args)
     run_demo(args.out, object_name=args.object, weights=args.weights, refs=args.refs, queries=args.queries,
-             points=args.points, size=args.size, seed=args.seed, use_kernels=not args.no_kernels,
-             sift=not args.no_sift, progress=not args.no_progress, retrieval_views=args.retrieval_views,
-             match_threshold=args.match_threshold, refine=args.refine)
+             size=args.size, seed=args.seed, use_kernels=not args.no_kernels, sift=not args.no_sift,
+             progress=not args.no_progress, match_threshold=args.match_threshold,
+             estimator=config_overrides(args, EstimatorConfig, "est_"),
+             template=config_overrides(args, TemplateConfig, "tpl_"))
     return 0
 
 
@@ -291,14 +292,7 @@ def add_build_template(sub) -> None:
     p.add_argument("--obj-id", type=int, required=True, help="object id")
     p.add_argument("--split", default="train", help="reference split (default: train)")
     p.add_argument("--out", required=True, help="output .safetensors file")
-    p.add_argument("--points", type=int, default=None, help="point budget (default: the weights' setting)")
-    p.add_argument("--view-percent", type=float, default=100.0,
-                   help="percentage of the views, farthest-point sampled over orientations (default 100)")
-    p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="keypoint sampling")
-    p.add_argument("--crop", type=int, default=None, help="template crop size (default: the weights' setting)")
-    p.add_argument("--template-rotations", type=_angles, default=None, metavar="DEG,DEG,...",
-                   help="rotated copies of every reference crop, degrees (0 = none; default: the weights' setting)")
-    p.add_argument("--seed", type=int, default=0)
+    add_config_flags(p, TemplateConfig, "tpl_")
     p.add_argument("--no-progress", action="store_true")
     _network_flags(p)
     p.set_defaults(func=_run_build_template)
@@ -310,12 +304,9 @@ def _run_build_template(args) -> int:
 
     _threads(args)
     views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
-    tpl = build_template(views, weights=args.weights, max_points=args.points, sampling=args.sampling,
-                         view_percent=args.view_percent, crop_size=args.crop, seed=args.seed,
-                         rotations=args.template_rotations,
-                         use_kernels=not args.no_kernels,
+    tpl = build_template(views, weights=args.weights, use_kernels=not args.no_kernels,
                          overrides=network_overrides(grayscale=args.grayscale, layer=args.layer) or None,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, **config_overrides(args, TemplateConfig, "tpl_"))
     tpl.save(args.out)
     n_rot = len(tpl.rotations)
     print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views // n_rot} of {len(views)} views of object "
@@ -326,52 +317,42 @@ def _run_build_template(args) -> int:
 
 # ----------------------------------------------------------------------------------------------- estimate
 
-def _estimator_flags(p) -> None:
-    """EstimatorConfig's inference flags (estimate, evaluate); None = the setting recorded with the weights."""
-    p.add_argument("--retrieval-views", type=int, default=None,
-                   help="0: match the whole template (the paper); K: a second pass on the points of the K best-"
-                        "scoring reference views (default: the weights' setting)")
-    p.add_argument("--rotations", type=_angles, default=None, metavar="DEG,DEG,...",
-                   help="in-plane rotation hypotheses of the query crop in degrees, the one with the most PnP "
-                        "inliers wins (0 = one pass; default: the weights' setting)")
-    p.add_argument("--rotation-candidates", type=int, default=None, metavar="N",
-                   help="with view retrieval: only the N rotation hypotheses whose first pass scores best go on to "
-                        "the second pass and PnP (0 = all; default: the weights' setting)")
-    p.add_argument("--first-pass-points", type=int, default=None, metavar="N",
-                   help="with view retrieval: the first pass (which ranks the views and hypotheses) on N template "
-                        "points strided over the template (0 = all; default: the weights' setting)")
-    p.add_argument("--first-pass-layers", type=int, default=None, metavar="K",
-                   help="with view retrieval: the first pass stops after K IO-Layers and ranks the views by that "
-                        "layer's pruning score (0 = the whole network; default: the weights' setting)")
-    p.add_argument("--corr-window", type=int, default=None, metavar="W",
-                   help="0: PnP on the coarse cell centres; odd W >= 3: each coarse keypoint moved to the "
-                        "correlation peak of its template point's fine feature over W x W query pixels "
-                        "(default: the weights' setting)")
-    p.add_argument("--corr-temperature", type=float, default=None, metavar="T",
-                   help="softmax temperature of --corr-window (default: the weights' setting)")
-    p.add_argument("--depth-calibration", type=float, default=None, metavar="S",
-                   help="the final pose's translation multiplied by S, the weights' depth calibration (1: off; "
-                        "default: the weights' setting)")
-    p.add_argument("--roll-refine", type=_angles_or_none, default=None, metavar="DEG,DEG,...|none",
-                   help="with view retrieval and rotated template copies: the best pose's residual roll against its "
-                        "reference view taken out, one rolled crop and second pass per offset from it (0: one at "
-                        "the residual; none: off; default: the weights' setting)")
-    p.add_argument("--refine", choices=("3d", "2d", "none"), default=None,
-                   help="after PnP: 3d refinement, 2d (PnP on the 2D fine matcher's keypoints) or none "
-                        "(default: the weights' setting)")
-    p.add_argument("--crop-size", type=int, default=None, help="query crop size (default: the weights' setting)")
-    p.add_argument("--robust-px", type=float, default=None,
-                   help="the PnP pose's final Huber refinement over the matches within 2x the threshold, its scale "
-                        "in crop pixels (0: off; default 4)")
-    p.add_argument("--merge-deg", type=float, default=None,
-                   help="PnP on the pooled inliers of the two best candidates when their poses agree within this "
-                        "many degrees (and 10 %% of the distance); 0: off (default 20)")
-    p.add_argument("--subcell-temperature", type=float, default=None,
-                   help="sub-cell keypoints, the softmax over the 3x3 cells around each match at this temperature "
-                        "(0: cell centres; default 0)")
-    p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="fp32",
-                   help="network precision of the estimator (bf16: CPU autocast; auto: bf16 only where the CPU has "
-                        "native bf16; default fp32)")
+def add_config_flags(p, cls, dest_prefix: str) -> None:
+    """One flag per field of the settings class ``cls`` (:class:`~posematcher.pose.config.EstimatorConfig`,
+    :class:`~posematcher.pose.config.TemplateConfig`): ``--NAME`` (the field's ``flag``, else its name with dashes),
+    the field's help and default, its choices; stored as ``args.<dest_prefix><field>``, None when not given (then
+    the weights' recorded setting or the field's default applies: :meth:`for_model`).  Read back with
+    :func:`config_overrides`.  The values are checked by the settings class (its messages name the field)."""
+    for f in dataclasses.fields(cls):
+        md = f.metadata
+        d = f.default
+        kw: dict = {}
+        if md["choices"]:
+            kw["choices"] = md["choices"]
+        elif isinstance(d, bool):
+            kw.update(type=_bool, metavar="true|false")
+        elif isinstance(d, tuple):
+            kw.update(type=_angles_or_none if d == () else _angles, metavar="DEG,DEG,..." + ("|none" if d == () else ""))
+        else:
+            kw["type"] = type(d)
+        shown = ("none" if d == () else ",".join(f"{a:g}" for a in d)) if isinstance(d, tuple) else \
+            str(d).lower() if isinstance(d, bool) else d
+        where = "the weights' setting, else " if md["recorded"] else ""
+        p.add_argument("--" + (md["flag"] or f.name.replace("_", "-")), dest=dest_prefix + f.name, default=None,
+                       help=f"{md['help']} (default: {where}{shown})".replace("%", "%%"), **kw)
+
+
+def config_overrides(args, cls, dest_prefix: str) -> dict:
+    """The fields of ``cls`` given on the command line (:func:`add_config_flags`)."""
+    return {f.name: getattr(args, dest_prefix + f.name) for f in dataclasses.fields(cls)
+            if getattr(args, dest_prefix + f.name, None) is not None}
+
+
+def _bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t not in ("true", "false", "1", "0", "yes", "no"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return t in ("true", "1", "yes")
 
 
 def _angles(text: str) -> tuple[float, ...]:
@@ -389,15 +370,6 @@ def _angles_or_none(text: str) -> tuple[float, ...]:
     return () if text.strip().lower() == "none" else _angles(text)
 
 
-def _estimator_kw(args) -> dict:
-    """The estimator settings given on the command line (the others come with the weights or the estimator)."""
-    from .pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
-
-    kw = {k: getattr(args, k) for k in (*WEIGHTS_SETTINGS, *ESTIMATOR_SETTINGS) if getattr(args, k) is not None}
-    kw["precision"] = args.precision
-    return kw
-
-
 def add_estimate(sub) -> None:
     p = sub.add_parser("estimate", help="estimate an object's pose in one image from its template",
                        description="Box zoom-in crop, the network, PnP RANSAC and 3D refinement. Prints the pose "
@@ -409,8 +381,7 @@ def add_estimate(sub) -> None:
     p.add_argument("--camera", default=None, help="intrinsics JSON: BOP camera.json, {cam_K: [9]} or {K: 3x3}")
     p.add_argument("--bbox", type=_floats(4, "x,y,w,h"), default=None,
                    help="object box x,y,w,h in pixels (default: the whole image)")
-    p.add_argument("--reproj-px", type=float, default=8.0, help="PnP RANSAC threshold, crop pixels (default 8)")
-    _estimator_flags(p)
+    add_config_flags(p, EstimatorConfig, "est_")
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
     p.add_argument("--weights", default=None, help="weights (must be the template's; default as build-template)")
@@ -430,9 +401,9 @@ def _run_estimate(args) -> int:
     tpl = Template.load(args.template)
     from posematcher.model.config import network_overrides
 
+    kw = config_overrides(args, EstimatorConfig, "est_")
     est = PoseEstimator(tpl, weights=args.weights, use_kernels=not args.no_kernels,
-                        overrides=network_overrides(refine=args.refine) or None,
-                        reproj_px=args.reproj_px, **_estimator_kw(args))
+                        overrides=network_overrides(refine=kw.get("refine")) or None, **kw)
     res = est.estimate(img, K, args.bbox)
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
@@ -472,22 +443,12 @@ def add_evaluate(sub) -> None:
     p.add_argument("--detections", default=None,
                    help="boxes: a BOP detections JSON, or 'gt' (default: the dataset's detections named in its "
                         "dataset_info.json, else the ground-truth visible boxes)")
-    p.add_argument("--points", type=int, default=None, help="template points (default: the weights' setting)")
-    p.add_argument("--template-percent", type=float, default=100.0,
-                   help="percentage of reference views (10/25/50/75/100; farthest-point over orientations)")
-    p.add_argument("--sampling", choices=("uniform", "fps"), default="uniform", help="template keypoint sampling")
     p.add_argument("--prune", type=float, default=None,
                    help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")
-    _estimator_flags(p)
     p.add_argument("--match-threshold", type=float, default=None,
                    help="coarse match confidence threshold in [0, 1) (default: the network's)")
-    p.add_argument("--template-crop", type=int, default=None,
-                   help="template crop size (default: the weights' setting)")
-    p.add_argument("--template-rotations", type=_angles, default=None, metavar="DEG,DEG,...",
-                   help="rotated copies of every reference crop in the template, degrees (0 = none; default: the "
-                        "weights' setting)")
-    p.add_argument("--reproj-px", type=float, default=None, help="PnP RANSAC threshold, crop pixels")
-    p.add_argument("--seed", type=int, default=0)
+    add_config_flags(p, EstimatorConfig, "est_")
+    add_config_flags(p, TemplateConfig, "tpl_")
     p.add_argument("--viz", default=None, metavar="DIR", help="write visualisation PNGs here")
     p.add_argument("--viz-max", type=int, default=5, help="visualisations per object (default 5)")
     p.add_argument("--templates", default=None, metavar="DIR",
@@ -499,26 +460,15 @@ def add_evaluate(sub) -> None:
 
 def _run_evaluate(args) -> int:
     from posematcher.eval import EvalConfig, evaluate
-    from posematcher.pose.estimator import ESTIMATOR_SETTINGS
-
     _threads(args)
     out = args.out or f"runs/eval_{args.method}"
     cfg = EvalConfig(method=args.method, split=args.split, ref_split=args.ref_split,
                      objects=args.objects, max_queries=args.max_queries, detections=args.detections,
-                     weights=args.weights, use_kernels=not args.no_kernels, template_points=args.points,
-                     template_percent=args.template_percent, sampling=args.sampling, prune=args.prune,
-                     match_threshold=args.match_threshold, retrieval_views=args.retrieval_views,
-                     precision=args.precision, rotations=args.rotations, template_crop=args.template_crop,
-                     template_rotations=args.template_rotations,
-                     rotation_candidates=args.rotation_candidates, first_pass_points=args.first_pass_points,
-                     first_pass_layers=args.first_pass_layers,
-                     corr_window=args.corr_window, corr_temperature=args.corr_temperature,
-                     depth_calibration=args.depth_calibration, roll_refine=args.roll_refine, refine=args.refine,
-                     grayscale=args.grayscale, layer=args.layer, crop_size=args.crop_size,
-                     reproj_px=args.reproj_px, seed=args.seed, viz_dir=args.viz,
-                     **{k: getattr(args, k) for k in ESTIMATOR_SETTINGS},
-                     viz_max=args.viz_max,
-                     templates_dir=args.templates)
+                     weights=args.weights, use_kernels=not args.no_kernels,
+                     estimator=config_overrides(args, EstimatorConfig, "est_"),
+                     template=config_overrides(args, TemplateConfig, "tpl_"),
+                     prune=args.prune, match_threshold=args.match_threshold, grayscale=args.grayscale,
+                     layer=args.layer, viz_dir=args.viz, viz_max=args.viz_max, templates_dir=args.templates)
     evaluate(args.bop, out, cfg, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr))
     print((Path(out) / "results.md").read_text(), end="")
     print(f"outputs in {out}/ (summary.json, results.md, results.csv, queries.csv, curves.csv, accuracy_curves.png, "

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping
 
 __all__ = ["run_demo", "demo_object", "DEFAULT_OBJECT", "DEMO_REQUIREMENTS"]
 
@@ -64,12 +64,13 @@ def _describe(obj) -> str:
 
 
 def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT_OBJECT, weights: str | None = None,
-             refs: int = 60, queries: int = 12, points: int | None = None, size: tuple[int, int] = (320, 240),
-             seed: int = 0, use_kernels: bool = True, sift: bool = True, progress: bool = True,
-             retrieval_views: int | None = None, match_threshold: float | None = None, refine: str | None = None,
+             refs: int = 60, queries: int = 12, size: tuple[int, int] = (320, 240), seed: int = 0,
+             use_kernels: bool = True, sift: bool = True, progress: bool = True, match_threshold: float | None = None,
+             estimator: Mapping[str, Any] | None = None, template: Mapping[str, Any] | None = None,
              log: Callable[[str], None] = print) -> dict:
     """Runs the demo (module docstring) on ``object_name`` (:func:`demo_object`); returns ``{"summary",
-    "sift_summary", "viz_dir", "seconds", "object", "weights"}`` (``weights``: the file loaded, None = random)."""
+    "sift_summary", "viz_dir", "seconds", "object", "weights"}`` (``weights``: the file loaded, None = random).
+    ``seed``: the rendering's; ``estimator``, ``template``: settings to change (:class:`EvalConfig`)."""
     from .eval import EvalConfig, evaluate
     from .eval.synthetic import make_synthetic_benchmark
     from .pose.weights import NO_WEIGHTS_NOTICE, resolve_weights
@@ -93,8 +94,7 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
     w = "random" if path is None else str(path)
     log(f"[2/3] template + pose estimation of {queries} queries (weights: "
         f"{'random init' if path is None else path}; inference settings: those recorded with the weights"
-        + ("" if points is None and retrieval_views is None and match_threshold is None and refine is None
-           else ", with the flags given") + ")")
+        + ("" if not (estimator or template) and match_threshold is None else ", with the flags given") + ")")
 
     def show(rec: dict) -> None:
         d, add = rec["diameter"], "ADD-S" if rec["symmetric"] else "ADD  "
@@ -106,9 +106,8 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
                 f"{rec['n_matches']} matches ({rec['n_inliers']} inliers), {1e3 * rec['time']:.0f} ms")
 
     viz = out / "viz"
-    cfg = EvalConfig(method="posematcher", weights=w, use_kernels=use_kernels, template_points=points,
-                     viz_dir=str(viz), viz_max=queries, seed=seed, retrieval_views=retrieval_views,
-                     match_threshold=match_threshold, refine=refine)
+    cfg = EvalConfig(method="posematcher", weights=w, use_kernels=use_kernels, estimator=estimator or {},
+                     template=template or {}, viz_dir=str(viz), viz_max=queries, match_threshold=match_threshold)
     summary = evaluate(out / "data", out / "eval", cfg, progress=progress, on_query=show)
     rate = summary["mean"]["add_s_01d"]
     log(f"posematcher: ADD(-S)@0.1d = {100 * rate:.1f} % of {summary['n_queries']} queries, "
@@ -118,7 +117,7 @@ def run_demo(out: str | Path = "posematcher_demo", *, object_name: str = DEFAULT
     if sift:
         log("[3/3] SIFT baseline on the same queries")
         sift_summary = evaluate(out / "data", out / "eval_sift",
-                                EvalConfig(method="sift", seed=seed, viz_dir=str(out / "viz_sift"), viz_max=3),
+                                EvalConfig(method="sift", viz_dir=str(out / "viz_sift"), viz_max=3),
                                 progress=False)
         log(f"sift: ADD(-S)@0.1d = {100 * sift_summary['mean']['add_s_01d']:.1f} %")
     secs = time.perf_counter() - t0

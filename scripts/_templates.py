@@ -10,9 +10,8 @@ def cached_template(templates: str | Path | None, ref, obj_id: int, model, weigh
     ``ref`` (a :class:`posematcher.data.bop.BopDataset`) and not written (:func:`posematcher.eval.evaluate.template_for`)."""
     from posematcher.eval.evaluate import EvalConfig, template_for
     from posematcher.pose import ReferenceViews
-    from posematcher.pose.weights import inference_settings
 
-    cfg = EvalConfig().resolved(model)
+    cfg = EvalConfig()
     path = Path(templates) / f"obj_{obj_id:06d}.safetensors" if templates else None
-    return template_for(ReferenceViews.from_bop(ref, obj_id, cfg.ref_split), path, cfg, model, weights_id,
-                        float(inference_settings(model)["template_crop_pad"]), save=False)
+    return template_for(ReferenceViews.from_bop(ref, obj_id, cfg.ref_split), path, cfg.template_config(model), model,
+                        weights_id, save=False)

@@ -5,9 +5,9 @@
     python scripts/record_inference_settings.py WEIGHTS OUT --set crop_size=192 --set rotations=0,90,180,270 \
         --match-threshold 0.05
 
-Keys: those of posematcher.pose.weights.INFERENCE_DEFAULTS (crop_size, crop_pad, refine, retrieval_views, rotation_candidates,
-rotations, first_pass_points, first_pass_layers, corr_window, corr_temperature, depth_calibration, template_crop, template_crop_pad, template_points,
-template_rotations).
+Keys: posematcher.pose.config.recorded_keys() (the EstimatorConfig and TemplateConfig fields the weights record:
+crop_size, crop_pad, refine, retrieval_views, rotations, ..., template_points, template_crop, template_rotations);
+the values are checked by those classes.
 """
 from __future__ import annotations
 
@@ -19,13 +19,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _value(key: str, text: str):
-    from posematcher.pose.weights import INFERENCE_DEFAULTS
+    import dataclasses
 
-    if key not in INFERENCE_DEFAULTS:
-        raise SystemExit(f"--set {key}: unknown key (expected one of {sorted(INFERENCE_DEFAULTS)})")
-    d = INFERENCE_DEFAULTS[key]
+    from posematcher.pose.config import recorded_keys
+
+    keys = recorded_keys()
+    if key not in keys:
+        raise SystemExit(f"--set {key}: unknown key (expected one of {sorted(keys)})")
+    cls, name = keys[key]
+    d = next(f.default for f in dataclasses.fields(cls) if f.name == name)
     if isinstance(d, tuple):
-        return tuple(float(x) for x in text.split(","))
+        return () if text.lower() == "none" else tuple(float(x) for x in text.split(","))
     return type(d)(text)
 
 

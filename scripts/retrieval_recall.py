@@ -21,7 +21,7 @@ def main(argv=None) -> int:
     from posematcher.eval.retrieval import retrieval_recall
     from posematcher.ops.cpu import cpu_model_name
     from posematcher.pose import PoseEstimator, ReferenceViews
-    from posematcher.pose.weights import inference_settings, load_model
+    from posematcher.pose.weights import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bop")
@@ -37,15 +37,14 @@ def main(argv=None) -> int:
         name, _, text = d.partition("=")
         designs[name] = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(text).items()}
     model, wid = load_model(None)
-    cfg = EvalConfig().resolved(model)
-    pad = inference_settings(model)["template_crop_pad"]
+    tcfg = EvalConfig().template_config(model)
     test = BopDataset(a.bop, split="test")
     out = {"benchmark": Path(a.bop).name, "cpu": cpu_model_name(), "threads": a.threads, "weights_id": wid,
            "max_queries": a.max_queries, "designs": {}}
     per = {name: [] for name in designs}
     for oid in sorted({i.obj_id for i in test.instances()}):
         tpl = template_for(ReferenceViews.from_bop(a.bop, oid, "train"),
-                           Path(a.templates) / f"obj_{oid:06d}.safetensors", cfg, model, wid, pad)
+                           Path(a.templates) / f"obj_{oid:06d}.safetensors", tcfg, model, wid)
         insts = [i for i in test.instances() if i.obj_id == oid][:a.max_queries]
         qs = [(test.read_rgb(i.scene_id, i.im_id), i.K, list(i.bbox_visib), i.R) for i in insts]
         for name, ch in designs.items():

@@ -20,12 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PnPResult", "solve_pnp", "MIN_MATCHES", "ROBUST_PX"]
+__all__ = ["PnPResult", "solve_pnp", "MIN_MATCHES"]
 
 MIN_MATCHES = 4
-# The network's matches (coarse cell centres): the final robust refinement's Huber scale, pixels (chosen on the
-# validation benchmark; docs/training.md).
-ROBUST_PX = 4.0
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,15 +9,18 @@ else the ground-truth visible box).  Errors and rates: :mod:`posematcher.eval.me
 
 * ``summary.json`` (fixed schema, :func:`~posematcher.eval.metrics.validate_summary`), ``results.md`` and
   ``results.csv`` (per object + mean), ``queries.csv`` (per query), ``curves.csv``, ``accuracy_curves.png``,
-  ``rates.png``, ``<method>_<dataset>-<split>.csv`` (BOP results), ``run.json`` (the settings),
+  ``rates.png``, ``<method>_<dataset>-<split>.csv`` (BOP results), ``run.json`` (the config given, the estimator
+  and template settings resolved, the network, the machine),
   ``templates/obj_XXXXXX.safetensors`` (posematcher; reused by a later run only when everything it depends on
   is the same: dataset root, reference split and its annotations, view ids, weights, points, sampling, crop size
   and pad, seed; else rebuilt),
   and ``viz/`` PNGs with ``viz_dir``.
 
-Ablations (:class:`EvalConfig`): ``prune`` (percent pruned after each IO-Layer, 10-90; the paper: 50),
-``template_percent`` (10/25/50/75/100 of the reference views, farthest-point over orientations),
-``refine`` (``3d`` / ``2d`` / ``none``), ``grayscale`` and ``layer`` (``io`` / ``onepose``: these two change the
+Settings (:class:`EvalConfig`): ``estimator`` and ``template`` change fields of
+:class:`~posematcher.pose.config.EstimatorConfig` and :class:`~posematcher.pose.config.TemplateConfig` (the others
+are the weights' recorded settings), e.g. ``template={"view_percent": 25}`` (the template-count ablation) or
+``estimator={"refine": "2d"}``; the network ablations are ``prune`` (percent pruned after each IO-Layer, 10-90;
+the paper: 50), ``match_threshold``, ``grayscale`` and ``layer`` (``io`` / ``onepose``: these two change the
 network, so trained weights must have been trained that way).
 
 Example:
@@ -29,9 +32,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -40,99 +43,79 @@ from ..model.config import network_overrides as _network_overrides
 __all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
 
 METHODS = ("posematcher", "sift")
+# EstimatorConfig fields the SIFT baseline's settings (SiftConfig) share
+SIFT_SHARED = ("crop_size", "crop_pad", "reproj_px", "ransac_iters", "ransac_confidence", "seed")
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Settings of :func:`evaluate` (see the module docstring)."""
+    """Settings of :func:`evaluate` (see the module docstring).
+
+    Attributes:
+        method: ``"posematcher"`` or ``"sift"``.
+        split, ref_split: the evaluated split and the reference views' split.
+        objects: object ids or names (None: all); max_queries: per object, the first ones (None: all).
+        detections: a detections JSON, ``"gt"``, or None (the dataset's detections, else the ground-truth boxes).
+        weights, use_kernels: the network (:mod:`posematcher.pose.weights`) and the C++ kernel path.
+        estimator: :class:`~posematcher.pose.config.EstimatorConfig` fields to change, e.g. ``{"rotations": (0,),
+            "retrieval_views": 5}``; the others are the weights' settings (:meth:`EstimatorConfig.for_model`).
+            The SIFT baseline takes those of its own settings it shares (``crop_size``, ``crop_pad``,
+            ``reproj_px``, ``ransac_iters``, ``ransac_confidence``, ``seed``).
+        template: :class:`~posematcher.pose.config.TemplateConfig` fields to change, e.g. ``{"max_points": 4096,
+            "view_percent": 25}`` (SIFT: ``view_percent``).
+        prune, match_threshold, grayscale, layer: network config changes (ablations; None / False: the
+            network's): percent pruned after each IO-Layer, the coarse match threshold, grayscale input, the
+            attention layer type (``"io"`` / ``"onepose"``; these last two need weights trained that way).
+        viz_dir, viz_max: visualisation PNGs (per object at most ``viz_max``).
+        templates_dir: where templates are cached and reused (None: ``OUT/templates``).
+    """
     method: str = "posematcher"
     split: str = "test"
     ref_split: str = "train"
-    objects: tuple[int, ...] | None = None
-    max_queries: int | None = None          # per object (the first ones)
-    detections: str | None = None           # a detections JSON, "gt", or None = the dataset's (else gt)
+    objects: tuple[int, ...] | str | None = None
+    max_queries: int | None = None
+    detections: str | None = None
     weights: str | None = None
     use_kernels: bool = True
-    # None below: the setting recorded with the weights (posematcher.pose.weights.inference_settings)
-    template_points: int | None = None
-    template_percent: float = 100.0
-    sampling: str = "uniform"
-    template_crop: int | None = None
-    template_rotations: tuple[float, ...] | None = None   # rotated copies of the reference crops (build_template)
-    prune: float | None = None              # percent pruned after each IO-Layer (None = the network's config)
-    match_threshold: float | None = None    # coarse dual-softmax confidence threshold (None = the network's)
-    retrieval_views: int | None = None      # > 0: second pass on the best views' points (EstimatorConfig)
-    precision: str = "fp32"                 # the estimator's network precision: "fp32" | "bf16" (EstimatorConfig)
-    refine: str | None = None               # "3d" | "2d" | "none"
-    rotations: tuple[float, ...] | None = None   # in-plane rotation hypotheses, degrees (EstimatorConfig)
-    rotation_candidates: int | None = None       # hypotheses past the first pass (EstimatorConfig; 0 = all)
-    first_pass_points: int | None = None         # template points of the first pass (EstimatorConfig; 0 = all)
-    first_pass_layers: int | None = None         # IO-Layers of the first pass (EstimatorConfig; 0 = all)
-    corr_window: int | None = None               # correlation refinement of the keypoints (EstimatorConfig; 0 = off)
-    corr_temperature: float | None = None        # its softmax temperature (EstimatorConfig)
-    depth_calibration: float | None = None       # the final translation times this (EstimatorConfig; 1 = off)
-    roll_refine: tuple[float, ...] | None = None  # rolled crops taking out the pose's residual roll (EstimatorConfig)
+    estimator: Mapping[str, Any] = field(default_factory=dict)
+    template: Mapping[str, Any] = field(default_factory=dict)
+    prune: float | None = None
+    match_threshold: float | None = None
     grayscale: bool = False
-    layer: str | None = None                # "io" | "onepose" | None (the network's config)
-    crop_size: int | None = None
-    reproj_px: float | None = None          # None = the method's default
-    robust_px: float | None = None          # posematcher's final Huber PnP refinement, px (None = the estimator's)
-    subcell_temperature: float | None = None  # posematcher's sub-cell keypoints (None = the estimator's; 0 = off)
-    merge_deg: float | None = None          # posematcher's candidate merge (None = the estimator's; 0 = off)
-    seed: int = 0
+    layer: str | None = None
     viz_dir: str | None = None
-    viz_max: int = 5                        # per object
-    templates_dir: str | None = None        # default: OUT/templates
+    viz_max: int = 5
+    templates_dir: str | None = None
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method: expected one of {METHODS}, got {self.method!r}")
-        if self.prune is not None and not 0 <= self.prune < 100:
-            raise ValueError(f"prune: expected a percentage in [0, 100) pruned after each layer, got {self.prune!r}")
-        if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
-            raise ValueError(f"match_threshold: expected a confidence in [0, 1), got {self.match_threshold!r}")
-        from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS, EstimatorConfig
+        from ..checks import check_choice, check_int, check_real
+        from ..pose.config import EstimatorConfig, TemplateConfig, check_overrides
 
-        given = {k: getattr(self, k) for k in (*WEIGHTS_SETTINGS, *ESTIMATOR_SETTINGS)
-                 if getattr(self, k) is not None}
-        EstimatorConfig(precision=self.precision, **given)   # its checks, its messages
-        if not 0 < self.template_percent <= 100:
-            raise ValueError(f"template_percent: expected a percentage in (0, 100], got {self.template_percent!r}")
-        if self.max_queries is not None and self.max_queries < 1:
-            raise ValueError(f"max_queries: expected >= 1, got {self.max_queries!r}")
-        if self.layer not in (None, "io", "onepose"):
-            raise ValueError(f"layer: expected 'io' or 'onepose', got {self.layer!r}")
-        from ..data.geometry import check_angles
+        check_choice(self.method, "method", METHODS)
+        object.__setattr__(self, "estimator", check_overrides(EstimatorConfig, self.estimator, "estimator"))
+        object.__setattr__(self, "template", check_overrides(TemplateConfig, self.template, "template"))
+        if self.prune is not None:
+            check_real(self.prune, "prune", min=0, max=100, max_open=True, note="percent pruned after each layer")
+        if self.match_threshold is not None:
+            check_real(self.match_threshold, "match_threshold", min=0, max=1, max_open=True)
+        if self.max_queries is not None:
+            check_int(self.max_queries, "max_queries", min=1)
+        check_int(self.viz_max, "viz_max", min=0)
+        if self.layer is not None:
+            check_choice(self.layer, "layer", ("io", "onepose"))
 
-        if self.template_rotations is not None:
-            object.__setattr__(self, "template_rotations",
-                               check_angles(self.template_rotations, "template_rotations", distinct=True))
-        if self.rotations is not None:
-            object.__setattr__(self, "rotations", check_angles(self.rotations, "rotations"))
-        if self.roll_refine:
-            object.__setattr__(self, "roll_refine", check_angles(self.roll_refine, "roll_refine"))
-        for name in ("template_points", "template_crop"):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+    def template_config(self, model=None):
+        """The :class:`~posematcher.pose.config.TemplateConfig` of this run: ``template`` over the settings
+        recorded with ``model``'s weights."""
+        from ..pose.config import TemplateConfig
 
-    def resolved(self, model=None) -> "EvalConfig":
-        """This config with every None setting taken from ``model``'s weights
-        (:func:`posematcher.pose.weights.inference_settings`; their fallbacks without a model)."""
-        from ..pose.weights import inference_settings
-
-        from ..pose.estimator import WEIGHTS_SETTINGS
-
-        rec = inference_settings(model)
-        ch = {k: rec[k] for k in ("template_points", "template_crop", "template_rotations", *WEIGHTS_SETTINGS)
-              if getattr(self, k) is None}
-        return dataclasses.replace(self, **ch)      # __post_init__ makes the angles tuples of floats
+        return TemplateConfig.for_model(model, **self.template)
 
 
 def network_overrides(cfg: EvalConfig, n_layers: int = 3) -> dict:
     """The network config changes of the ablation flags (:func:`posematcher.model.config.network_overrides`)."""
     return _network_overrides(prune=cfg.prune, layer=cfg.layer, match_threshold=cfg.match_threshold,
-                              grayscale=cfg.grayscale, refine=cfg.refine, n_layers=n_layers)
+                              grayscale=cfg.grayscale, refine=cfg.estimator.get("refine"), n_layers=n_layers)
 
 
 def parse_objects(spec: str | Sequence | None, ds) -> tuple[int, ...] | None:
@@ -246,21 +229,18 @@ def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
     return max(cands, key=lambda d: _iou(d["bbox"], gt_box))["bbox"]
 
 
-def _template_key(views, cfg: EvalConfig, wid: str | None, crop_pad: float) -> dict:
+def _template_key(views, tcfg, wid: str | None) -> dict:
     """Everything a cached template depends on, as its metadata records it (:func:`posematcher.pose.build_template`):
-    the source of the views (dataset root, reference split, annotations id), which views, the weights, the point
-    budget and sampling, the crop, the seed and the rotated copies.  The network architecture is checked apart (its
-    backbone).  ``cfg``: resolved (:meth:`EvalConfig.resolved`)."""
+    the source of the views (dataset root, reference split, annotations id), which views, the weights, and the
+    :class:`~posematcher.pose.config.TemplateConfig` ``tcfg`` (point budget, sampling, crop, seed, rotated copies).
+    The network architecture is checked apart (its backbone)."""
     from ..pose import select_views_fps
 
-    if cfg.template_rotations is None:
-        raise ValueError("cfg: expected a resolved EvalConfig (template_rotations is None)")
-
     return {"source": views.source, "view_ids": [int(views.view_ids[i])
-                                                 for i in select_views_fps(views.R, cfg.template_percent)],
-            "weights_id": wid, "max_points": cfg.template_points, "view_percent": float(cfg.template_percent),
-            "sampling": cfg.sampling, "crop_size": cfg.template_crop, "crop_pad": float(crop_pad), "seed": cfg.seed,
-            "rotations": [float(a) for a in cfg.template_rotations]}
+                                                 for i in select_views_fps(views.R, tcfg.view_percent)],
+            "weights_id": wid, "max_points": tcfg.max_points, "view_percent": float(tcfg.view_percent),
+            "sampling": tcfg.sampling, "crop_size": tcfg.crop_size, "crop_pad": float(tcfg.crop_pad),
+            "seed": tcfg.seed, "rotations": [float(a) for a in tcfg.rotations]}
 
 
 # metadata fields added after the format's first files, with the value those files had
@@ -274,15 +254,15 @@ def _template_ok(tpl, want: dict) -> bool:
     return all(k in m and m[k] == v for k, v in want.items())
 
 
-def template_for(views, path: str | Path | None, cfg: EvalConfig, model, wid: str | None, crop_pad: float, *,
-                 save: bool = True, progress: bool = False):
+def template_for(views, path: str | Path | None, tcfg, model, wid: str | None, *, save: bool = True,
+                 progress: bool = False):
     """The template of ``views`` that ``evaluate`` uses: the file ``path`` when it loads and was built from the same
-    views, weights and template settings (:func:`_template_key`, the same backbone), else one built here with
-    ``cfg``'s settings (written to ``path`` when ``save``).  ``cfg``: resolved (:meth:`EvalConfig.resolved`);
-    ``crop_pad``: the weights' ``template_crop_pad``; ``path`` None: always built."""
+    views, weights and template settings (:func:`_template_key`, the same backbone), else one built here with the
+    :class:`~posematcher.pose.config.TemplateConfig` ``tcfg`` (:meth:`EvalConfig.template_config`; written to
+    ``path`` when ``save``).  ``path`` None: always built."""
     from ..pose import Template, build_template
 
-    want = _template_key(views, cfg, wid, crop_pad)
+    want = _template_key(views, tcfg, wid)
     tpl = None
     if path is not None and Path(path).is_file():
         try:
@@ -292,10 +272,7 @@ def template_for(views, path: str | Path | None, cfg: EvalConfig, model, wid: st
         if tpl is not None and not (_template_ok(tpl, want) and tpl.model_config.backbone == model.config.backbone):
             tpl = None
     if tpl is None:
-        tpl = build_template(views, model=model, weights_id=wid, max_points=cfg.template_points,
-                             sampling=cfg.sampling, view_percent=cfg.template_percent,
-                             crop_size=cfg.template_crop, crop_pad=crop_pad, seed=cfg.seed,
-                             rotations=cfg.template_rotations, progress=progress)
+        tpl = build_template(views, model=model, weights_id=wid, config=tcfg, progress=progress)
         if save and path is not None:
             tpl.save(path)
     return tpl
@@ -314,7 +291,6 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     from ..ops import CORE_ISA
     from ..ops.cpu import cpu_model_name
     from ..pose import PoseEstimator, ReferenceViews, SiftEstimator
-    from ..pose.estimator import ESTIMATOR_SETTINGS, WEIGHTS_SETTINGS
     from ..pose.weights import load_model
     from . import report
     from .metrics import metrics_dataset, metrics_index, model_points_for_metrics, pose_errors, rates, summary_dict
@@ -359,12 +335,10 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     if cfg.method == "posematcher":
         model, wid = load_model(cfg.weights, use_kernels=cfg.use_kernels, overrides=ov)
         log(f"network {model.config.name} ({wid}), kernels {'on' if cfg.use_kernels else 'off'}")
-    cfg = cfg.resolved(model)
-    from ..pose.weights import inference_settings
-
-    crop_pad = float(inference_settings(model)["template_crop_pad"])
+    tcfg = cfg.template_config(model)
     tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
     records: list[dict] = []
+    est_config = None
     per_obj: dict[int, dict] = {}
     diameters = {}
     total_time, t_build = 0.0, 0.0
@@ -383,26 +357,17 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
             t0 = time.perf_counter()
             views = ReferenceViews.from_bop(ref_ds, oid, cfg.ref_split)
             if cfg.method == "sift":
-                kw = {"crop_size": cfg.crop_size, "seed": cfg.seed}
-                if cfg.reproj_px is not None:
-                    kw["reproj_px"] = cfg.reproj_px
-                if cfg.template_percent < 100:
+                kw = {k: v for k, v in cfg.estimator.items() if k in SIFT_SHARED}
+                if tcfg.view_percent < 100:
                     from ..pose import select_views_fps
 
-                    views = views.subset(select_views_fps(views.R, cfg.template_percent))
+                    views = views.subset(select_views_fps(views.R, tcfg.view_percent))
                 est = SiftEstimator(views, progress=progress and len(views) > 50, **kw)
                 n_pts = est.num_points
             else:
-                tpl = template_for(views, tdir / f"obj_{oid:06d}.safetensors", cfg, model, wid, crop_pad,
-                                   progress=progress)
-                ecfg = {**{k: getattr(cfg, k) for k in WEIGHTS_SETTINGS}, "seed": cfg.seed,
-                        "precision": cfg.precision}
-                if cfg.reproj_px is not None:
-                    ecfg["reproj_px"] = cfg.reproj_px
-                for k in ESTIMATOR_SETTINGS:
-                    if getattr(cfg, k) is not None:
-                        ecfg[k] = getattr(cfg, k)
-                est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **ecfg)
+                tpl = template_for(views, tdir / f"obj_{oid:06d}.safetensors", tcfg, model, wid, progress=progress)
+                est = PoseEstimator(tpl, model=model, use_kernels=cfg.use_kernels, **cfg.estimator)
+                est_config = est.config
                 n_pts = tpl.num_points
             t_build += time.perf_counter() - t0
             log(f"object {oid} {names.get(str(oid), '')}: {len(views)} reference views, {n_pts} points "
@@ -458,6 +423,9 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     report.plot_rates(out, summary, names)
     report.write_bop_results(out / f"{cfg.method}_{ds.name}-{cfg.split}.csv", records)
     run = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
+           # the settings resolved (the defaults, the weights' recorded ones, the config's)
+           "estimator": None if est_config is None else dataclasses.asdict(est_config),
+           "template": None if cfg.method == "sift" else dataclasses.asdict(tcfg),
            "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
            "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),

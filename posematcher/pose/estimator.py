@@ -19,8 +19,8 @@ template's object cache is shared by all hypotheses.  A template with rotated co
 (``Template.rotations``) adds the template's roll to each hypothesis: with view retrieval a second-pass candidate
 is a (query rotation, roll) pair, and its second pass matches that roll's best views.
 
-The defaults of :class:`EstimatorConfig` come with the weights (:func:`~posematcher.pose.weights.inference_settings`:
-the settings the run was trained and validated with); keywords override them.
+The settings are an :class:`~posematcher.pose.config.EstimatorConfig`: its defaults, then those recorded with the
+weights (the settings the run was validated with), then the keywords given (:meth:`EstimatorConfig.for_model`).
 
 Fewer than 4 matches or a failed PnP give ``R = t = None`` and a ``reason``; never an exception (bad *inputs*,
 e.g. a wrong image shape, are ValueErrors).  The C++ kernels are used by default (``use_kernels=True``).
@@ -34,8 +34,6 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -45,25 +43,16 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..data.geometry import apply_affine, check_angles, check_K, residual_roll_deg
-from ..grid import check_crop_size
+from ..data.geometry import apply_affine, check_K, residual_roll_deg
 from ..data.three_view import crop_view, dzi_box, roll_crop
-from .pnp import MIN_MATCHES, ROBUST_PX, solve_pnp
+from ..ops.cpu import PRECISIONS, resolve_precision
+from .config import REFINE_MODES, EstimatorConfig
+from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
 from .views import check_rgb
 
-__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "WEIGHTS_SETTINGS",
-           "check_bbox", "zoom_crop"]
-
-REFINE_MODES = ("3d", "2d", "none")
-# EstimatorConfig fields that default to the setting recorded with the weights and that `evaluate` and the CLI
-# expose (None there = the weights' setting).
-WEIGHTS_SETTINGS = ("crop_size", "refine", "retrieval_views", "rotations", "rotation_candidates", "first_pass_points",
-                    "first_pass_layers", "corr_window", "corr_temperature", "depth_calibration", "roll_refine")
-# EstimatorConfig fields the weights do not record that `evaluate` and the CLI also expose (None there = this
-# class's default).
-ESTIMATOR_SETTINGS = ("robust_px", "subcell_temperature", "merge_deg")
-from ..ops.cpu import PRECISIONS, resolve_precision
+__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "check_bbox", "zoom_crop",
+           "solve_matches"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,171 +96,6 @@ class PoseResult:
         """PnP inliers among ``matches`` (0 without an inlier mask)."""
         inl = self.matches.get("inliers")
         return 0 if inl is None else int(np.count_nonzero(inl))
-
-
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Inference settings of :class:`PoseEstimator` (the network's own settings live in its config).
-
-    The field defaults here are the fallbacks; :meth:`for_model` takes the ones recorded with the weights.
-
-    Attributes:
-        crop_size: side of the square query crop (multiple of 8; the weights record their training crop).
-        crop_pad: the crop is the box's longer side x this (training's dynamic zoom-in used 1.5).
-        reproj_px: PnP RANSAC inlier threshold, crop pixels (a coarse cell is 8 px).
-        subcell_temperature: > 0: each coarse keypoint moved to the softmax-weighted mean of the 3 x 3 query cells
-            around its cell, weighted by their coarse similarity to the matched point over this temperature
-            (:func:`~posematcher.model.coarse_expectation`; 0: the cell centre).
-        merge_deg, merge_trans: when the two best (rotation, roll) candidates' PnP poses agree (rotations within
-            ``merge_deg`` degrees, translations within ``merge_trans`` of the distance), one PnP on the union of
-            their inliers gives the pose (more matches, a steadier depth; not with ``refine="3d"``; ``merge_deg``
-            0: off).
-        robust_px: the PnP pose's final Huber refinement over the matches within 2 x ``reproj_px``, its scale in
-            crop pixels (:func:`~posematcher.pose.solve_pnp`; 0: off).
-        ransac_iters, ransac_confidence: RANSAC settings.
-        refine: ``"3d"`` (PnP then 3D refinement, the paper's best), ``"2d"`` (PnP on the 2D fine matcher's
-            keypoints; the model needs ``fine.enabled``), ``"none"`` (PnP on the coarse matches).
-        seed: OpenCV RNG seed for RANSAC.
-        cache_object: compute the template's query-independent network work (3D position encoding, the first
-            IO-Layer's object side: :meth:`PoseMatcher.encode_object`) once and reuse it for every query
-            (same results; ~7 * Cc floats a template point, 42 MiB for 16384 points of cpu_small); False
-            recomputes it per query.
-        precision: ``"fp32"`` (default), ``"bf16"`` or ``"auto"`` (bf16 only where the CPU has native bf16,
-            AMX / AVX512-BF16: elsewhere bf16 is emulated and slower than fp32): the network (forward, object cache, 3D refinement) under
-            CPU autocast bfloat16, i.e. its convolutions and linear layers in bf16 (fast on CPUs with AMX /
-            AVX512-BF16), while the attention, dual-softmax matching, pruning and the refinement geometry stay
-            float32 (as in autocast training).  Results differ from fp32 (bf16 features: in bench/bm_pipeline.py's
-            random-weights case 67-69 of 69 matches agree); not validated on trained weights yet.
-        retrieval_views: 0 (default, the paper): match against the whole template.  ``k > 0``: two passes (an
-            extension, not in the paper) -- the first over the whole template scores each reference view by the
-            summed pruning confidence (``obj_score``) of its points that survive the pruning (with
-            ``first_pass_layers``: its points that layer ran on, by that layer's pruning score), the second
-            matches the query against the points of the ``k`` best views only (the template's point budget
-            over ``k`` views: a density close to training's two templates, and fewer look-alike points from
-            far views competing in the dual softmax).  Costs a second, smaller forward pass.  With rotated copies
-            in the template: the ``k`` best views of one roll (see ``rotation_candidates``).
-        rotations: in-plane rotation hypotheses of the query crop, degrees (``(0.0,)``: one pass, the paper).
-            Each runs the network, PnP and refinement on the crop rotated about its centre; the one with the
-            most PnP inliers gives the pose (see the module docstring).  Reference views rendered or captured
-            at one roll meet queries at any roll: ``(0, 90, 180, 270)`` leaves at most 45 degrees to the
-            network (trained with ``inplane_rot_deg``).  Costs one pass each.
-        rotation_candidates: with view retrieval: ``n > 0`` runs the second pass, PnP and refinement only for the
-            ``n`` candidates whose first pass scores best (the summed score of their ``retrieval_views`` best
-            views); a candidate is a query rotation, or with rotated copies in the template (``Template.rotations``)
-            a (query rotation, template roll) pair scored by that roll's best views.  0 (default) runs them for
-            every candidate (rotations x rolls second passes).
-        first_pass_points: with view retrieval: ``n > 0`` runs the first pass (which only ranks the reference
-            views, and the rotation hypotheses) on ``n`` template points evenly strided over the template's
-            order (every view keeps its share), with an object cache of its own; the second pass still matches
-            the retrieved views' full points.  0 (default) or ``n >=`` the template's points: the whole template.
-        first_pass_layers: with view retrieval: ``k > 0`` stops the first pass after ``k`` IO-Layers (fewer than
-            the network has) and ranks the views by that layer's pruning score over every point it ran on
-            (``PoseMatcher.forward(layers=k)``); 0 (default): the whole network, the final ``obj_score``.
-        corr_window: 0 (default, the paper): PnP on the coarse cell centres (or the 2D fine matcher's keypoints).
-            An odd ``w >= 3``: each coarse keypoint moves to the soft-argmax of the cosine similarity between its
-            template point's fine feature and the query's fine map over ``w x w`` pixels around the cell centre
-            (:func:`~posematcher.model.correlation_refine`; no trained fine matcher needed).  Not with
-            ``refine="2d"``.
-        corr_temperature: the softmax temperature of ``corr_window`` (> 0).
-        roll_refine: with view retrieval and rotated copies in the template: after the candidates' PnP, the best
-            pose's residual roll against its candidate's best reference view (the in-plane angle of ``R_view R^T``,
-            :func:`~posematcher.data.geometry.residual_roll_deg`) is taken out -- for each offset here (degrees), the query crop rolled by
-            the residual plus the offset, the second pass run again on the same views, PnP -- and these results
-            compete with the candidates (PnP inliers; the two best are merged when they agree, ``merge_deg``):
-            the roll comes from the correspondences instead of a grid of query rotations (one first pass instead
-            of one per rotation).  ``()`` (default): off; ``(0,)``: one rolled crop; ``(0, 7.5)``: two, the second
-            a partner for the merge on another sampling of the image.  Residuals under 1 degree are left alone.
-        depth_calibration: the final pose's translation is multiplied by this (> 0; 1: off): a calibration of the
-            weights' systematic depth bias, chosen on validation objects and recorded with the weights.  Scaling
-            ``t`` moves the object along the rays through it: its projected centre stays, its image size changes
-            by ``1 / depth_calibration``.  ``R_init, t_init`` keep the uncorrected pose.
-    """
-    crop_size: int = 256
-    crop_pad: float = 1.5
-    reproj_px: float = 8.0
-    robust_px: float = ROBUST_PX
-    subcell_temperature: float = 0.0
-    merge_deg: float = 20.0
-    merge_trans: float = 0.1
-    ransac_iters: int = 1000
-    ransac_confidence: float = 0.999
-    refine: str = "3d"
-    seed: int = 0
-    cache_object: bool = True
-    precision: str = "fp32"
-    retrieval_views: int = 0
-    rotations: tuple[float, ...] = (0.0,)
-    rotation_candidates: int = 0
-    first_pass_points: int = 0
-    first_pass_layers: int = 0
-    corr_window: int = 0
-    corr_temperature: float = 0.1
-    depth_calibration: float = 1.0
-    roll_refine: tuple[float, ...] = ()
-
-    def __post_init__(self) -> None:
-        check_crop_size(self.crop_size, "crop_size")
-        if not self.crop_pad > 0:
-            raise ValueError(f"crop_pad: expected > 0, got {self.crop_pad!r}")
-        if not self.reproj_px > 0:
-            raise ValueError(f"reproj_px: expected > 0 pixels, got {self.reproj_px!r}")
-        for name in ("robust_px", "subcell_temperature", "merge_deg", "merge_trans"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: expected a finite number >= 0 (0: off), got {v!r}")
-        if isinstance(self.ransac_iters, bool) or not isinstance(self.ransac_iters, int) or self.ransac_iters < 1:
-            raise ValueError(f"ransac_iters: expected an int >= 1, got {self.ransac_iters!r}")
-        if not 0 < self.ransac_confidence < 1:
-            raise ValueError(f"ransac_confidence: expected a value in (0, 1), got {self.ransac_confidence!r}")
-        if self.refine not in REFINE_MODES:
-            raise ValueError(f"refine: expected one of {REFINE_MODES}, got {self.refine!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
-        if isinstance(self.retrieval_views, bool) or not isinstance(self.retrieval_views, int) \
-                or self.retrieval_views < 0:
-            raise ValueError(f"retrieval_views: expected an int >= 0 (0 = the whole template), got "
-                             f"{self.retrieval_views!r}")
-        object.__setattr__(self, "rotations", check_angles(self.rotations, "rotations"))
-        if isinstance(self.rotation_candidates, bool) or not isinstance(self.rotation_candidates, int) \
-                or self.rotation_candidates < 0:
-            raise ValueError(f"rotation_candidates: expected an int >= 0 (0 = every hypothesis), got "
-                             f"{self.rotation_candidates!r}")
-        if isinstance(self.first_pass_points, bool) or not isinstance(self.first_pass_points, int) \
-                or self.first_pass_points < 0:
-            raise ValueError(f"first_pass_points: expected an int >= 0 (0 = the whole template), got "
-                             f"{self.first_pass_points!r}")
-        if isinstance(self.first_pass_layers, bool) or not isinstance(self.first_pass_layers, int) \
-                or self.first_pass_layers < 0:
-            raise ValueError(f"first_pass_layers: expected an int >= 0 (0 = the whole network), got "
-                             f"{self.first_pass_layers!r}")
-        w = self.corr_window
-        if isinstance(w, bool) or not isinstance(w, int) or w < 0 or (w > 0 and (w < 3 or w % 2 == 0)):
-            raise ValueError(f"corr_window: expected 0 (off) or an odd int >= 3, got {w!r}")
-        if w and self.refine == "2d":
-            raise ValueError("corr_window: the correlation refinement replaces the 2D fine matcher's keypoints; "
-                             "use one of corr_window > 0 and refine='2d'")
-        if not (isinstance(self.corr_temperature, (int, float)) and not isinstance(self.corr_temperature, bool)
-                and 0 < self.corr_temperature < float("inf")):
-            raise ValueError(f"corr_temperature: expected a finite number > 0, got {self.corr_temperature!r}")
-        object.__setattr__(self, "roll_refine", () if self.roll_refine == () else
-                           check_angles(self.roll_refine, "roll_refine"))
-        d = self.depth_calibration
-        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (math.isfinite(d) and d > 0):
-            raise ValueError(f"depth_calibration: expected a finite number > 0 (1: off), got {d!r}")
-
-    @classmethod
-    def for_model(cls, model=None, **changes) -> "EstimatorConfig":
-        """The settings recorded with ``model``'s weights (:func:`~posematcher.pose.weights.inference_settings`),
-        then ``changes``."""
-        from .weights import inference_settings
-
-        rec = inference_settings(model)
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = set(changes) - names
-        if bad:
-            raise TypeError(f"EstimatorConfig: unknown settings {sorted(bad)} (expected some of {sorted(names)})")
-        base = {k: v for k, v in rec.items() if k in names}
-        return cls(**{**base, **changes})       # __post_init__ makes rotations a tuple of floats
 
 
 def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, float, float]:
@@ -334,6 +158,33 @@ def _roll_back(res: PoseResult, Rz: np.ndarray, deg: float) -> PoseResult:
     R, t = back(res.R, res.t)
     R0, t0 = back(res.R_init, res.t_init)
     return dataclasses.replace(res, R=R, t=t, R_init=R0, t_init=t0, rotation_deg=deg)
+
+
+def solve_matches(kp_crop: np.ndarray, pts3d: np.ndarray, conf: np.ndarray, K_crop: np.ndarray, A: np.ndarray,
+                  template_idx: np.ndarray, cfg, timings: dict[str, float]) -> PoseResult:
+    """The solve stage shared by :class:`PoseEstimator` and the SIFT baseline: 2D-3D matches (``kp_crop [N, 2]``
+    crop pixels, ``pts3d [N, 3]`` mm, ``conf [N]``, ``template_idx [N]``; ``K_crop``, ``A [2, 3]`` image -> crop
+    pixels) -> :func:`~posematcher.pose.solve_pnp` with ``cfg``'s ``reproj_px``, ``ransac_iters``,
+    ``ransac_confidence``, ``seed`` and ``robust_px`` (0 where ``cfg`` has none) -> a :class:`PoseResult` in the
+    camera ``K_crop`` describes (its ``matches["kpts2d"]`` in image pixels), or a failure with its reason (fewer
+    than :data:`~posematcher.pose.pnp.MIN_MATCHES` matches, no PnP consensus).  ``timings["pnp"]`` is set."""
+    import cv2
+
+    Ai = cv2.invertAffineTransform(np.asarray(A, np.float64))
+    n = len(kp_crop)
+    matches = {"kpts2d": apply_affine(Ai, kp_crop) if n else np.zeros((0, 2)), "pts3d": pts3d, "conf": conf,
+               "inliers": np.zeros(n, bool), "template_idx": template_idx}
+    if n < MIN_MATCHES:
+        timings.setdefault("pnp", 0.0)
+        return _failure(f"only {n} matches (PnP needs >= {MIN_MATCHES})", n, matches, timings)
+    t0 = time.perf_counter()
+    p = solve_pnp(kp_crop, pts3d, K_crop, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed,
+                  robust_px=getattr(cfg, "robust_px", 0.0))
+    timings["pnp"] = (time.perf_counter() - t0) * 1e3
+    matches["inliers"] = p.inliers
+    if not p.ok:
+        return _failure(p.reason, n, matches, timings)
+    return PoseResult(p.R, p.t, float(p.inliers.sum()) / float(n), n, matches, timings, None, p.R, p.t)
 
 
 class PoseEstimator:
@@ -746,38 +597,20 @@ class PoseEstimator:
         return dataclasses.replace(res, t=np.asarray(res.t, np.float64) * s)
 
     def _pose(self, kp, pts, conf, Kc, A, tidx, tm, pred) -> PoseResult:
-        cfg = self.config
-        import cv2
-
-        Ai = cv2.invertAffineTransform(np.asarray(A, np.float64))
-        n = len(kp)
-        matches = {"kpts2d": apply_affine(Ai, kp) if n else np.zeros((0, 2)), "pts3d": pts, "conf": conf,
-                   "inliers": np.zeros(n, bool), "template_idx": tidx}
-        if n < MIN_MATCHES:
-            tm.setdefault("pnp", 0.0)
-            tm.setdefault("refine", 0.0)
-            return _failure(f"only {n} matches (PnP needs >= {MIN_MATCHES})", n, matches, tm)
+        """:func:`solve_matches`, then the 3D refinement of its pose with the network's output ``pred`` (None:
+        none)."""
+        res = solve_matches(kp, pts, conf, Kc, A, tidx, self.config, tm)
         t0 = time.perf_counter()
-        p = solve_pnp(kp, pts, Kc, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed,
-                      robust_px=cfg.robust_px)
-        tm["pnp"] = (time.perf_counter() - t0) * 1e3
-        matches["inliers"] = p.inliers
-        if not p.ok:
-            tm["refine"] = 0.0
-            return _failure(p.reason, n, matches, tm)
-        R, t = p.R, p.t
-        t0 = time.perf_counter()
-        if pred is not None:
+        if res.ok and pred is not None:
             with torch.inference_mode(), self._autocast():
-                r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(R).float()[None],
-                                      torch.from_numpy(t).float()[None])
+                r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(res.R).float()[None],
+                                      torch.from_numpy(res.t).float()[None])
             t_ref = r["t_refined"][0].double().numpy()
             # no valid re-projected match: the refiner's output is meaningless, keep the PnP pose
             if bool(r["ref_valid"][0].any()) and np.isfinite(t_ref).all() and t_ref[2] > 0:
-                t = t_ref
-        tm["refine"] = (time.perf_counter() - t0) * 1e3
-        score = float(p.inliers.sum()) / float(n)
-        return PoseResult(R, t, score, n, matches, tm, None, p.R, p.t)
+                res = dataclasses.replace(res, t=t_ref)
+        tm["refine"] = (time.perf_counter() - t0) * 1e3 if res.ok else 0.0
+        return res
 
     def estimate_batch(self, queries: Iterable[Mapping[str, Any] | Sequence], progress: bool = True,
                        desc: str = "estimate") -> list[PoseResult]:

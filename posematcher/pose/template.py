@@ -30,6 +30,7 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -41,14 +42,13 @@ import torch
 
 from ..data.geometry import apply_affine, backproject, check_angles, rot_z, to_object
 from ..data.three_view import crop_view, dzi_box, mask_to_box, roll_crop
-from ..grid import check_crop_size
+from .config import SAMPLINGS, TemplateConfig
 from .views import ReferenceViews, View, select_views_fps
 
 __all__ = ["Template", "build_template", "sample_keypoints", "farthest_point_sampling_2d", "TEMPLATE_VERSION",
            "SAMPLINGS"]
 
 TEMPLATE_VERSION = 1
-SAMPLINGS = ("uniform", "fps")
 _META_KEY = "posematcher_template"
 _TENSORS = ("feat_c", "feat_f", "pts3d", "kpts2d", "view_idx", "view_R", "view_t", "view_K")
 
@@ -245,11 +245,9 @@ def _split_budget(total: int, n: int) -> list[int]:
 
 
 def build_template(views: ReferenceViews, model=None, weights: str | Path | None = None, *,
-                   max_points: int | None = None, sampling: str = "uniform", view_percent: float = 100.0,
-                   crop_size: int | None = None, crop_pad: float | None = None, batch_size: int = 8, seed: int = 0,
-                   use_kernels: bool = True, overrides: Mapping[str, Mapping[str, Any]] | None = None,
-                   progress: bool = False, weights_id: str | None = None,
-                   rotations: tuple[float, ...] | list[float] | None = None) -> Template:
+                   config: TemplateConfig | None = None, use_kernels: bool = True,
+                   overrides: Mapping[str, Mapping[str, Any]] | None = None, progress: bool = False,
+                   weights_id: str | None = None, **settings) -> Template:
     """Builds a :class:`Template` from posed reference views.
 
     Args:
@@ -257,21 +255,14 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
             ``name`` go into the metadata).
         model: a :class:`PoseMatcher` to use (then pass ``weights_id`` to name its weights), or None to load one
             with ``weights`` (:mod:`posematcher.pose.weights`), ``use_kernels`` and ``overrides``.
-        max_points: the point budget (paper: 16k), spread evenly over the views.  This and ``crop_size`` /
-            ``crop_pad`` default (None) to the settings recorded with the weights
-            (:func:`~posematcher.pose.weights.inference_settings`: ``template_points``, ``template_crop``,
-            ``template_crop_pad``).
-        sampling: ``"uniform"`` (random mask pixels) or ``"fps"`` (farthest-point in each view).
-        view_percent: use this percentage of the views, chosen by farthest-point sampling over orientations
-            (the paper's template-count ablation); the budget is spread over the chosen views.
-        crop_size: side of the square template crop (multiple of 8).  crop_pad: crop = mask box x this.
-        batch_size: crops per backbone call (at least one view's copies).  seed: the keypoint sampling's seed.  progress: a progress bar.
-        rotations: in-plane rotations of each reference crop, degrees (module docstring; ``(0.0,)``: none, the
-            paper; None: the weights' ``template_rotations``).  Keypoints a turned crop cuts off are left out
-            of that copy.
+        config: a :class:`~posematcher.pose.config.TemplateConfig`; by default the settings recorded with the
+            weights (:meth:`TemplateConfig.for_model`).  ``settings``: fields of it to change, e.g.
+            ``max_points=4096``, ``crop_size=192``, ``rotations=(0, 90, 180, 270)``, ``view_percent=25``,
+            ``sampling="fps"``, ``seed=1`` (the fields and what they do: :class:`TemplateConfig`).
+        progress: a progress bar.
     """
     from ..model import PoseMatcher
-    from .weights import inference_settings, load_model
+    from .weights import load_model
 
     if not isinstance(views, ReferenceViews):
         raise TypeError(f"views: expected ReferenceViews, got {type(views).__name__}")
@@ -281,19 +272,13 @@ def build_template(views: ReferenceViews, model=None, weights: str | Path | None
         raise TypeError(f"model: expected a PoseMatcher, got {type(model).__name__}")
     elif weights_id is None:
         weights_id = "unnamed"
-    rec = inference_settings(model)
-    max_points = rec["template_points"] if max_points is None else max_points
-    crop_size = rec["template_crop"] if crop_size is None else crop_size
-    crop_pad = rec["template_crop_pad"] if crop_pad is None else crop_pad
-    rotations = rec["template_rotations"] if rotations is None else rotations
-    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 1:
-        raise ValueError(f"max_points: expected an int >= 1, got {max_points!r}")
-    if sampling not in SAMPLINGS:
-        raise ValueError(f"sampling: expected one of {SAMPLINGS}, got {sampling!r}")
-    check_crop_size(crop_size, "crop_size")
-    if not crop_pad > 0:
-        raise ValueError(f"crop_pad: expected > 0, got {crop_pad!r}")
-    rots = check_angles(rotations, "rotations", distinct=True)
+    if config is not None and not isinstance(config, TemplateConfig):
+        raise TypeError(f"config: expected a TemplateConfig, got {type(config).__name__}")
+    settings = {k: v for k, v in settings.items() if v is not None}      # None: the weights' setting
+    cfg = TemplateConfig.for_model(model, **settings) if config is None else dataclasses.replace(config, **settings)
+    max_points, sampling, view_percent, crop_size, crop_pad, batch_size, seed, rots = (
+        cfg.max_points, cfg.sampling, cfg.view_percent, cfg.crop_size, cfg.crop_pad, cfg.batch_size, cfg.seed,
+        cfg.rotations)
     n_rot = len(rots)
     was_training = model.training
     model.eval()

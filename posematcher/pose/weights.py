@@ -28,9 +28,8 @@ import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "INFERENCE_DEFAULTS", "resolve_weights",
-           "weights_id", "load_model", "apply_overrides", "config_of_weights", "inference_settings",
-           "record_inference_settings"]
+__all__ = ["DEFAULT_WEIGHTS", "NO_WEIGHTS_NOTICE", "INFERENCE_FIELDS", "resolve_weights", "weights_id", "load_model",
+           "apply_overrides", "config_of_weights", "record_inference_settings"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cpu_xfeat_ft.safetensors"
 NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is missing): using a seeded random "
@@ -41,39 +40,6 @@ NO_WEIGHTS_NOTICE = (f"no trained weights at {DEFAULT_WEIGHTS} (the file is miss
 # the model config, next to the training-only ones (PoseMatcherConfig.weights_layout).
 from ..model.config import INFERENCE_FIELDS  # noqa: E402  (re-exported)
 
-
-# Inference settings that travel with the weights (``PoseMatcher.inference``, the ``"inference"`` metadata of the
-# file, chosen on the validation objects of the run: docs/training.md).  These values apply where a file records
-# none (random weights, files from before).  The coarse match threshold travels in the network config itself.
-INFERENCE_DEFAULTS: dict[str, Any] = {
-    "crop_size": 256,            # query crop side (EstimatorConfig.crop_size)
-    "crop_pad": 1.5,             # query crop = box x this (EstimatorConfig.crop_pad)
-    "refine": "3d",              # EstimatorConfig.refine
-    "retrieval_views": 0,        # EstimatorConfig.retrieval_views
-    "rotations": (0.0,),         # in-plane rotation hypotheses, degrees (EstimatorConfig.rotations)
-    "rotation_candidates": 0,    # EstimatorConfig.rotation_candidates
-    "first_pass_points": 0,      # EstimatorConfig.first_pass_points (0 = the whole template)
-    "first_pass_layers": 0,      # EstimatorConfig.first_pass_layers (0 = the whole network)
-    "corr_window": 0,            # EstimatorConfig.corr_window (0 = PnP on the coarse cell centres)
-    "corr_temperature": 0.1,     # EstimatorConfig.corr_temperature
-    "depth_calibration": 1.0,          # EstimatorConfig.depth_calibration (1 = no depth calibration)
-    "roll_refine": (),           # EstimatorConfig.roll_refine (() = off)
-    "template_crop": 256,        # reference crop side (build_template's crop_size)
-    "template_crop_pad": 1.2,    # build_template's crop_pad
-    "template_points": 16384,    # build_template's max_points
-    "template_rotations": (0.0,),  # build_template's rotations (rotated copies of the reference crops)
-}
-
-
-def inference_settings(model=None) -> dict[str, Any]:
-    """:data:`INFERENCE_DEFAULTS` updated with the settings recorded with ``model``'s weights (its
-    ``inference`` attribute; unknown keys are ignored, lists become tuples)."""
-    rec = dict(getattr(model, "inference", None) or {})
-    out = dict(INFERENCE_DEFAULTS)
-    for k in INFERENCE_DEFAULTS:
-        if k in rec:
-            out[k] = tuple(rec[k]) if isinstance(rec[k], list) else rec[k]
-    return out
 
 
 def resolve_weights(weights: str | Path | None) -> Path | None:
@@ -227,7 +193,8 @@ def _metadata(path: Path) -> dict[str, Any]:
 def record_inference_settings(src: str | Path, dst: str | Path, settings: Mapping[str, Any],
                               match_threshold: float | None = None) -> Path:
     """Writes a copy of the weights file ``src`` to ``dst`` with ``settings`` (keys of
-    :data:`INFERENCE_DEFAULTS`, merged over the ones ``src`` records) as its inference settings and, when given,
+    :func:`~posematcher.pose.config.recorded_keys`, values checked by their settings class, merged over the ones
+    ``src`` records) as its inference settings and, when given,
     ``match_threshold`` as the network config's coarse threshold (an inference field).  The tensors are
     unchanged, and so is :func:`weights_id`: templates built with ``src`` stay valid (unless the new settings
     change how a template is built: ``template_*``)."""
@@ -238,9 +205,13 @@ def record_inference_settings(src: str | Path, dst: str | Path, settings: Mappin
     path = resolve_weights(src)
     if path is None:
         raise ValueError(f"src: expected a weights file, got {src!r}")
-    bad = set(settings) - set(INFERENCE_DEFAULTS)
+    from .config import check_overrides, recorded_keys
+
+    keys = recorded_keys()
+    bad = set(settings) - set(keys)
     if bad:
-        raise ValueError(f"settings: unknown keys {sorted(bad)} (expected some of {sorted(INFERENCE_DEFAULTS)})")
+        raise ValueError(f"settings: unknown keys {sorted(bad)} (expected some of {sorted(keys)})")
+    settings = {k: check_overrides(keys[k][0], {keys[k][1]: v}, "settings")[keys[k][1]] for k, v in settings.items()}
     meta = _metadata(path)
     cfg = config_of_weights(path)
     if match_threshold is not None:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from posematcher import cli
+from posematcher.pose.config import TemplateConfig
 from posematcher.eval import EvalConfig, evaluate, validate_summary
 from posematcher.eval.report import read_bop_results
 
@@ -65,8 +66,8 @@ class TestSift:
 
 class TestPoseMatcher:
     def test_runs_end_to_end_with_ablation_flags(self, tiny_bop, tiny_weights, tmp_path):
-        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
-                         template_points=256, template_percent=50, prune=30, crop_size=64, template_crop=64)
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2, prune=30,
+                         estimator={"crop_size": 64}, template={"max_points": 256, "view_percent": 50, "crop_size": 64})
         s = evaluate(tiny_bop, tmp_path, cfg, progress=False)
         validate_summary(s)
         assert s["n_queries"] == 2 and s["method"] == "posematcher"
@@ -81,7 +82,8 @@ class TestPoseMatcher:
         mtime = (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns
         evaluate(tiny_bop, tmp_path, cfg, progress=False)
         assert (tmp_path / "templates" / "obj_000001.safetensors").stat().st_mtime_ns == mtime
-        evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template_points=128), progress=False)
+        evaluate(tiny_bop, tmp_path, dataclasses.replace(cfg, template={**cfg.template, "max_points": 128}),
+                 progress=False)
         assert Template.load(tmp_path / "templates" / "obj_000001.safetensors").num_points == 128
 
     def test_template_cache_is_per_dataset(self, tiny_weights, tmp_path, gl):
@@ -97,8 +99,8 @@ class TestPoseMatcher:
             make_benchmark([textured_box(dims, seed=2)], roots[name], n_refs=6, n_queries=1, size=(160, 120),
                            seed=0)
         out = tmp_path / "out"
-        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), max_queries=1, template_points=64,
-                         crop_size=64, template_crop=64, detections="gt")
+        cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), max_queries=1, detections="gt",
+                         estimator={"crop_size": 64}, template={"max_points": 64, "crop_size": 64})
         tp = out / "templates" / "obj_000001.safetensors"
         extent = {}
         for name in ("big", "small", "big"):
@@ -119,16 +121,13 @@ class TestPoseMatcher:
         from posematcher.pose import ReferenceViews
 
         views = ReferenceViews.from_bop(tiny_bop, 1, "train")
-        cfg = EvalConfig(method="sift", template_points=128, template_crop=64, template_percent=50)
-        with pytest.raises(ValueError, match="resolved"):
-            _template_key(views, cfg, "sha256:abc", 1.2)
-        cfg = dataclasses.replace(cfg, template_rotations=(0.0,))
-        k = _template_key(views, cfg, "sha256:abc", 1.2)
+        cfg = TemplateConfig(max_points=128, crop_size=64, view_percent=50, crop_pad=1.2)
+        k = _template_key(views, cfg, "sha256:abc")
         assert set(k) == {"source", "view_ids", "weights_id", "max_points", "view_percent", "sampling", "crop_size",
                           "crop_pad", "seed", "rotations"}
         assert k["source"]["dataset"] == str(tiny_bop.resolve()) and len(k["view_ids"]) == 15
         assert k["crop_pad"] == 1.2 and k["max_points"] == 128 and k["crop_size"] == 64 and k["rotations"] == [0.0]
-        rot = _template_key(views, dataclasses.replace(cfg, template_rotations=(0.0, 90.0)), "sha256:abc", 1.2)
+        rot = _template_key(views, dataclasses.replace(cfg, rotations=(0.0, 90.0)), "sha256:abc")
         assert rot["rotations"] == [0.0, 90.0]
 
     def test_template_for_reuses_only_a_matching_file(self, tiny_bop, tiny_weights, tmp_path):
@@ -140,21 +139,21 @@ class TestPoseMatcher:
 
         model, wid = load_model(str(tiny_weights))
         views = ReferenceViews.from_bop(tiny_bop, 1, "train")
-        cfg = EvalConfig(template_points=128, template_crop=64).resolved(model)
+        cfg = EvalConfig(template={"max_points": 128, "crop_size": 64}).template_config(model)
         path = tmp_path / "obj_000001.safetensors"
-        built = template_for(views, path, cfg, model, wid, 1.2)
+        built = template_for(views, path, cfg, model, wid)
         assert path.is_file() and built.num_points == 128 and built.weights_id == wid
         mtime = path.stat().st_mtime_ns
-        again = template_for(views, path, cfg, model, wid, 1.2)
+        again = template_for(views, path, cfg, model, wid)
         assert path.stat().st_mtime_ns == mtime and torch.equal(again.feat_c, built.feat_c)
-        other = template_for(views, path, dataclasses.replace(cfg, template_points=64), model, wid, 1.2, save=False)
+        other = template_for(views, path, dataclasses.replace(cfg, max_points=64), model, wid, save=False)
         assert other.num_points == 64 and path.stat().st_mtime_ns == mtime      # rebuilt, the file left alone
-        assert template_for(views, None, cfg, model, wid, 1.2).num_points == 128
+        assert template_for(views, None, cfg, model, wid).num_points == 128
 
     @pytest.mark.parametrize("rot", [90.0, (), (0.0, 360.0), (0.0, float("inf")), ("a",)])
     def test_bad_template_rotations(self, rot):
-        with pytest.raises(ValueError, match="template_rotations"):
-            EvalConfig(template_rotations=rot)
+        with pytest.raises(ValueError, match="rotations"):
+            EvalConfig(template={"rotations": rot})
 
     def test_template_rotations_in_the_cache_key(self):
         """A template file from before rotated copies (no "rotations" field) is the plain template: it matches
@@ -172,7 +171,7 @@ class TestPoseMatcher:
 
     def test_match_threshold_overrides_the_network(self, tiny_bop, tiny_weights, tmp_path):
         cfg = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=1,
-                         template_points=128, match_threshold=0.0, crop_size=64, template_crop=64)
+                         match_threshold=0.0, estimator={"crop_size": 64}, template={"max_points": 128, "crop_size": 64})
         evaluate(tiny_bop, tmp_path, cfg, progress=False)
         run = json.loads((tmp_path / "run.json").read_text())
         assert run["network_overrides"] == {"coarse": {"threshold": 0.0}}
@@ -193,14 +192,16 @@ class TestPoseMatcher:
                             or real(self, *a, **k))
         recorded = W.record_inference_settings(tiny_weights, tmp_path / "cal.safetensors", {"depth_calibration": 0.8})
         base = EvalConfig(method="posematcher", weights=str(tiny_weights), objects=(1,), max_queries=2,
-                          template_points=128, crop_size=64, template_crop=64)
-        for cfg, want in ((dataclasses.replace(base, depth_calibration=0.5), 0.5), (base, 1.0),
+                          estimator={"crop_size": 64}, template={"max_points": 128, "crop_size": 64})
+        cal = {"crop_size": 64, "depth_calibration": 0.5}
+        for cfg, want in ((dataclasses.replace(base, estimator=cal), 0.5), (base, 1.0),
                           (dataclasses.replace(base, weights=str(recorded)), 0.8),
-                          (dataclasses.replace(base, weights=str(recorded), depth_calibration=1.0), 1.0)):
+                          (dataclasses.replace(base, weights=str(recorded), estimator={**cal, "depth_calibration": 1.0}),
+                           1.0)):
             seen.clear()
             evaluate(tiny_bop, tmp_path / "out", cfg, progress=False)
             assert seen == [want, want]
-            assert json.loads((tmp_path / "out" / "run.json").read_text())["config"]["depth_calibration"] == want
+            assert json.loads((tmp_path / "out" / "run.json").read_text())["estimator"]["depth_calibration"] == want
 
     def test_architecture_flags_need_matching_weights(self, tiny_bop, tiny_weights, tmp_path):
         for kw in ({"grayscale": True}, {"layer": "onepose"}):

@@ -22,7 +22,7 @@ def _one_line_error(rc, err, cmd, msg):
 def template_file(tiny_bop, tiny_weights, tmp_path_factory):
     out = tmp_path_factory.mktemp("tpl") / "obj1.safetensors"
     rc = cli.main(["build-template", "--bop", str(tiny_bop), "--obj-id", "1", "--out", str(out), "--points", "128",
-                   "--crop", "64", "--weights", str(tiny_weights), "--view-percent", "25", "--no-progress"])
+                   "--template-crop", "64", "--weights", str(tiny_weights), "--template-percent", "25", "--no-progress"])
     assert rc == 0 and out.is_file()
     return out
 

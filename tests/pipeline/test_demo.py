@@ -37,9 +37,10 @@ class TestDemo:
         assert r["weights"] == str(weights) and f"(weights: {weights};" in text
         assert "inference settings: those recorded with the weights)" in text
         run = json.loads((tmp_path / "demo" / "eval" / "run.json").read_text())
-        cfg = run["config"]
-        assert (cfg["retrieval_views"], cfg["refine"], cfg["rotations"]) == (2, "none", [0.0, 180.0])
-        assert (cfg["template_points"], cfg["crop_size"], cfg["template_crop"]) == (128, 64, 64)
+        est, tpl = run["estimator"], run["template"]           # the settings the run resolved
+        assert (est["retrieval_views"], est["refine"], est["rotations"]) == (2, "none", [0.0, 180.0])
+        assert (tpl["max_points"], est["crop_size"], tpl["crop_size"]) == (128, 64, 64)
+        assert run["config"]["estimator"] == {} and run["config"]["template"] == {}
         assert "note:" not in text and "random" not in text
         assert "of procedural/textured_box (" in text and "procedural texture" in text
         assert r["object"] == "procedural/textured_box"

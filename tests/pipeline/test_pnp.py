@@ -142,4 +142,4 @@ class TestRobustRefinement:
             with pytest.raises(ValueError, match="robust_px"):
                 EstimatorConfig(robust_px=bad)
         with pytest.raises(ValueError, match="robust_px"):
-            EvalConfig(robust_px=-2.0)
+            EvalConfig(estimator={"robust_px": -2.0})

@@ -29,11 +29,18 @@ def box_bench(tmp_path_factory, gl):
 def test_shipped_weights_are_the_default_and_carry_their_settings():
     assert W.DEFAULT_WEIGHTS.is_file(), "the shipped weights file is missing"
     model, wid = W.load_model(None)
-    s = W.inference_settings(model)
+    from posematcher.pose.config import EstimatorConfig, TemplateConfig, recorded_keys
+
     assert model.inference, "the shipped weights record no inference settings"
-    assert set(model.inference) <= set(W.INFERENCE_DEFAULTS)
+    assert set(model.inference) <= set(recorded_keys())
+    est, tpl = EstimatorConfig.for_model(model), TemplateConfig.for_model(model)
+    # every recorded setting reaches its field
+    for key, (cls, name) in recorded_keys().items():
+        if key in model.inference:
+            got = getattr(est if cls is EstimatorConfig else tpl, name)
+            assert list(got) == model.inference[key] if isinstance(got, tuple) else got == model.inference[key], key
     # rotation handling: query rotation hypotheses and/or rotated copies in the template
-    assert len(s["rotations"]) * len(s["template_rotations"]) > 1 and s["refine"] in ("none", "3d", "2d")
+    assert len(est.rotations) * len(tpl.rotations) > 1 and est.refine in ("none", "3d", "2d")
     assert wid.startswith("sha256:")
     assert model.config.backbone.kind == "xfeat" and W.DEFAULT_WEIGHTS.name == "cpu_xfeat_ft.safetensors"
 
