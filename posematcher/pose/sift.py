@@ -8,7 +8,8 @@ Query: the same box zoom-in as :class:`PoseEstimator` (``crop_size``, ``crop_pad
 nearest pooled descriptors per query descriptor, and a geometry-aware ratio test: the nearest neighbour is kept
 when its distance is below ``ratio`` x that of the nearest neighbour lying elsewhere on the object (more than
 ``distinct_frac`` x diameter away in 3D), so the same surface point seen in neighbouring views does not defeat
-Lowe's test.  Then EPnP RANSAC + LM (:func:`solve_pnp`).  Returns the same :class:`PoseResult`.
+Lowe's test.  Then the estimator's solve stage (:func:`~posematcher.pose.estimator.solve_matches`: EPnP RANSAC +
+LM), with this baseline's RANSAC settings.  Returns the same :class:`PoseResult`.
 
 Example:
     >>> views = ReferenceViews.from_bop("data/hope_bench", obj_id=1)                    # doctest: +SKIP
@@ -21,10 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..data.geometry import apply_affine, backproject, check_K, to_object
+from ..data.geometry import backproject, check_K, to_object
 from ..grid import check_crop_size
-from .estimator import PoseResult, zoom_crop
-from .pnp import MIN_MATCHES, solve_pnp
+from .estimator import PoseResult, solve_matches, zoom_crop
 from .views import ReferenceViews, check_rgb
 
 __all__ = ["SiftConfig", "SiftEstimator"]
@@ -132,20 +132,7 @@ class SiftEstimator:
             conf = np.where(np.isfinite(d2[keep]), 1.0 - dist[keep, 0] / np.maximum(d2[keep], 1e-9), 1.0)
             tidx = idx[keep, 0]
         tm["model"] = (time.perf_counter() - t0) * 1e3
-        n = len(kp)
-        Ai = cv2.invertAffineTransform(A)
-        matches = {"kpts2d": apply_affine(Ai, kp) if n else np.zeros((0, 2)), "pts3d": X, "conf": conf,
-                   "inliers": np.zeros(n, bool), "template_idx": tidx}
+        res = solve_matches(kp, X, conf, Kc, A, tidx, cfg, tm)
         tm["refine"] = 0.0
-        if n < MIN_MATCHES:
-            tm["pnp"] = 0.0
-            tm["total"] = (time.perf_counter() - t_all) * 1e3
-            return PoseResult(None, None, 0.0, n, matches, tm, f"only {n} SIFT matches (PnP needs >= {MIN_MATCHES})")
-        t0 = time.perf_counter()
-        p = solve_pnp(kp, X, Kc, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed)
-        tm["pnp"] = (time.perf_counter() - t0) * 1e3
-        matches["inliers"] = p.inliers
         tm["total"] = (time.perf_counter() - t_all) * 1e3
-        if not p.ok:
-            return PoseResult(None, None, 0.0, n, matches, tm, p.reason)
-        return PoseResult(p.R, p.t, float(p.inliers.sum()) / n, n, matches, tm, None, p.R, p.t)
+        return res

@@ -6,8 +6,8 @@ of PnP poses.
   Euclidean) from the centre of cell ``i``.  Precision = correct / predicted matches; recall = ground-truth
   cells (``gt_match >= 0``) with a correct prediction / ground-truth cells.
 * The pose of each sample is the estimator's PnP (:func:`posematcher.data.pnp.solve_pnp`: EPnP RANSAC with a
-  ``reproj_px`` inlier threshold, LM refinement on the inliers) on its matches; fewer than 6 matches or a PnP
-  failure give no pose (counted as a failure).  ADD (ADD-S for symmetric objects) is measured on the object's
+  ``reproj_px`` inlier threshold, LM refinement on the inliers) on its matches; fewer than its ``MIN_MATCHES`` or a
+  PnP failure give no pose (counted as a failure).  ADD (ADD-S for symmetric objects) is measured on the object's
   model points, :func:`posematcher.ops.add_or_adds`, and accuracy at 0.1 of the diameter by
   :func:`posematcher.ops.accuracy_curve`.
 
@@ -25,10 +25,8 @@ from ..data.pnp import solve_pnp
 from ..grid import cell_centres
 from ..ops import accuracy_curve, add_or_adds
 
-__all__ = ["coarse_match_counts", "pnp_pose", "pnp_poses", "validate_posematcher", "MIN_PNP_MATCHES",
-           "ObjectPoints"]
+__all__ = ["coarse_match_counts", "pnp_pose", "pnp_poses", "validate_posematcher", "ObjectPoints"]
 
-MIN_PNP_MATCHES = 6
 # obj_id -> (model points [P, 3] in mm, symmetric); None = use the sample's template points, not symmetric.
 ObjectPoints = Callable[[int], tuple[np.ndarray, bool]]
 
@@ -75,15 +73,14 @@ def coarse_match_counts(match_batch: torch.Tensor, match_idx_i: torch.Tensor, ma
 
 def pnp_pose(pts2d: np.ndarray, pts3d: np.ndarray, K: np.ndarray, reproj_px: float = 8.0,
              iterations: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(R [3, 3], t [3])`` object-to-camera from 2D-3D matches, or None (fewer than :data:`MIN_PNP_MATCHES`
-    matches, or no pose): the estimator's :func:`posematcher.data.pnp.solve_pnp` (EPnP RANSAC + LM refinement on
-    the inliers; ``seed`` seeds OpenCV's RNG for reproducible validation)."""
+    """``(R [3, 3], t [3])`` object-to-camera from 2D-3D matches, or None (no pose: fewer than
+    :data:`posematcher.data.pnp.MIN_MATCHES` matches, no consensus): the estimator's
+    :func:`posematcher.data.pnp.solve_pnp` (EPnP RANSAC + LM refinement on the inliers; ``seed`` seeds OpenCV's RNG
+    for reproducible validation; ``iterations`` fewer than the estimator's 1,000 keep the validation fast)."""
     pts2d = np.asarray(pts2d, dtype=np.float64).reshape(-1, 2)
     pts3d = np.asarray(pts3d, dtype=np.float64).reshape(-1, 3)
     if pts2d.shape[0] != pts3d.shape[0]:
         raise ValueError(f"pts2d, pts3d: expected the same number of points, got {pts2d.shape[0]} and {pts3d.shape[0]}")
-    if pts2d.shape[0] < MIN_PNP_MATCHES:
-        return None
     res = solve_pnp(pts2d, pts3d, np.asarray(K, dtype=np.float64).reshape(3, 3), reproj_px=reproj_px,
                     iterations=iterations, seed=seed)
     return (res.R, res.t) if res.ok else None

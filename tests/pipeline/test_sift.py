@@ -28,7 +28,7 @@ class TestSift:
 
     def test_blank_query_is_a_reason(self, views):
         res = SiftEstimator(views).estimate(np.zeros((192, 256, 3), np.uint8), views[0].K)
-        assert not res.ok and "SIFT matches" in res.reason and res.n_matches == 0
+        assert not res.ok and "only 0 matches" in res.reason and res.n_matches == 0
 
     def test_untextured_views(self):
         v = plane_views(2)

@@ -67,7 +67,11 @@ class TestPnP:
 
     def test_too_few_matches(self):
         pts, R, t, uv, *_ = _scene(1)
-        assert pnp_pose(uv[:5], pts[:5], K_CAM) is None
+        from posematcher.data.pnp import MIN_MATCHES
+
+        n = MIN_MATCHES - 1                                  # the estimator's minimum, one short
+        assert pnp_pose(uv[:n], pts[:n], K_CAM) is None
+        assert pnp_pose(uv[:8], pts[:8], K_CAM) is not None  # exact matches: a few more are enough
         with pytest.raises(ValueError, match="same number"):
             pnp_pose(uv[:7], pts[:8], K_CAM)
 
