@@ -159,24 +159,9 @@ def _threads(args) -> None:
 
 
 def _read_image(path: str):
-    import cv2
-    import numpy as np
+    from posematcher.data.bop import read_rgb_file
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"image: no such file {path!r}")
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"image: {path!r} is not a readable image file")
-    if img.dtype != np.uint8:
-        img = np.clip(img / 256.0, 0, 255).astype(np.uint8)
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[..., :3]
-    if img.ndim == 3 and img.shape[2] == 3:
-        img = np.ascontiguousarray(img[..., ::-1])
-    if img.ndim != 3 and img.ndim != 2:
-        raise InputError(f"image: {path!r} has an unsupported shape {list(img.shape)}")
-    return img
+    return read_rgb_file(path)
 
 
 def _read_K(args):

@@ -39,7 +39,25 @@ from .geometry import check_K, check_pose
 from .objects import ObjectModel, load_mesh
 
 __all__ = ["BopWriter", "BopDataset", "BopInstance", "write_ply", "load_detections", "write_detections",
-           "SYMMETRIC_OBJ_IDS", "mask_bbox", "write_json"]
+           "SYMMETRIC_OBJ_IDS", "mask_bbox", "write_json", "read_rgb_file"]
+
+
+def read_rgb_file(path: str | Path) -> np.ndarray:
+    """An image file as RGB uint8 ``[H, W, 3]``: gray repeated to 3 channels, an alpha channel dropped, 16-bit
+    scaled to 8.  FileNotFoundError / ValueError naming the file when it is missing or unreadable."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"image: no such file {str(p)!r}")
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"image: {str(p)!r} is not a readable image file")
+    if img.dtype != np.uint8:
+        img = np.clip(img / 256.0, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        return np.repeat(img[..., None], 3, 2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise ValueError(f"image: {str(p)!r} has an unsupported shape {list(img.shape)}")
+    return np.ascontiguousarray(img[..., 2::-1])
 
 # bop_toolkit dataset_params.py: objects evaluated with the symmetry-aware ADI error.
 SYMMETRIC_OBJ_IDS: dict[str, list[int]] = {
@@ -391,14 +409,7 @@ class BopDataset:
         p = self._find(scene_id, ("rgb", "gray"), f"{im_id:06d}")
         if p is None:
             raise FileNotFoundError(f"{self.split_dir / f'{scene_id:06d}'}: no rgb/ or gray/ image {im_id:06d}")
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError(f"{p}: unreadable image")
-        if img.dtype != np.uint8:
-            img = np.clip(img / 256.0, 0, 255).astype(np.uint8)
-        if img.ndim == 2:
-            return np.repeat(img[..., None], 3, 2)
-        return np.ascontiguousarray(img[..., 2::-1])
+        return read_rgb_file(p)
 
     def read_depth(self, scene_id: int, im_id: int) -> np.ndarray | None:
         """Depth float32 [H, W] in mm (depth_scale applied), or None when the split has no depth."""

@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..checks import check_int, check_real
+
 __all__ = ["BACKBONE_KINDS", "BackboneConfig", "TransformerConfig", "CoarseConfig", "FineConfig", "RefinerConfig",
            "PoseMatcherConfig", "PRESETS", "LAYER_TYPES", "INFERENCE_FIELDS", "TRAINING_FIELDS", "network_overrides"]
 
@@ -59,16 +61,6 @@ TRAINING_FIELDS: dict[str, tuple[str, ...]] = {
 
 LAYER_TYPES = ("io", "onepose")
 _SCALES = ("sqrt_dim", "cosine")
-
-
-def _check_int(name: str, v: Any, lo: int = 1) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
-
-
-def _check_float(name: str, v: Any, lo: float, hi: float, lo_open: bool = True) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo < v if lo_open else lo <= v) or v > hi:
-        raise ValueError(f"{name}: expected a float in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
 
 
 BACKBONE_KINDS = ("resnet_fpn", "xfeat")
@@ -97,11 +89,11 @@ class BackboneConfig:
     pretrained: bool = False
 
     def __post_init__(self) -> None:
-        _check_int("backbone.initial_dim", self.initial_dim)
+        check_int(self.initial_dim, "backbone.initial_dim", min=1)
         if len(self.block_dims) != 3:
             raise ValueError(f"backbone.block_dims: expected 3 ints, got {self.block_dims!r}")
         for d in self.block_dims:
-            _check_int("backbone.block_dims[*]", d)
+            check_int(d, "backbone.block_dims[*]", min=1)
         if self.kind not in BACKBONE_KINDS:
             raise ValueError(f"backbone.kind: expected one of {BACKBONE_KINDS}, got {self.kind!r}")
         for name in ("grayscale", "frozen", "pretrained"):
@@ -148,8 +140,8 @@ class TransformerConfig:
     def __post_init__(self) -> None:
         if self.layer_type not in LAYER_TYPES:
             raise ValueError(f"transformer.layer_type: expected one of {LAYER_TYPES}, got {self.layer_type!r}")
-        _check_int("transformer.n_layers", self.n_layers)
-        _check_int("transformer.nhead", self.nhead)
+        check_int(self.n_layers, "transformer.n_layers", min=1)
+        check_int(self.nhead, "transformer.nhead", min=1)
         if len(self.prune_keep) != self.n_layers - 1:
             raise ValueError(f"transformer.prune_keep: expected n_layers - 1 = {self.n_layers - 1} entries, "
                              f"got {self.prune_keep!r}")
@@ -160,7 +152,7 @@ class TransformerConfig:
         if len(self.pe3d_hidden) != 2:
             raise ValueError(f"transformer.pe3d_hidden: expected 2 ints, got {self.pe3d_hidden!r}")
         for d in self.pe3d_hidden:
-            _check_int("transformer.pe3d_hidden[*]", d)
+            check_int(d, "transformer.pe3d_hidden[*]", min=1)
 
 
 @dataclass(frozen=True)
@@ -177,8 +169,8 @@ class CoarseConfig:
     scale: str = "cosine"
 
     def __post_init__(self) -> None:
-        _check_float("coarse.temperature", self.temperature, 0.0, 1e6)
-        _check_float("coarse.threshold", self.threshold, 0.0, 1.0, lo_open=False)
+        check_real(self.temperature, "coarse.temperature", min=0.0, max=1e6, min_open=True)
+        check_real(self.threshold, "coarse.threshold", min=0.0, max=1.0, min_open=False)
         if self.scale not in _SCALES:
             raise ValueError(f"coarse.scale: expected one of {_SCALES}, got {self.scale!r}")
 
@@ -199,10 +191,10 @@ class FineConfig:
     concat_coarse: bool = True
 
     def __post_init__(self) -> None:
-        _check_int("fine.window", self.window, 3)
+        check_int(self.window, "fine.window", min=3)
         if self.window % 2 == 0:
             raise ValueError(f"fine.window: expected an odd int >= 3, got {self.window}")
-        _check_int("fine.nhead", self.nhead)
+        check_int(self.nhead, "fine.nhead", min=1)
 
 
 @dataclass(frozen=True)
@@ -231,15 +223,15 @@ class RefinerConfig:
     zoom_range: float = 0.25
 
     def __post_init__(self) -> None:
-        _check_int("refiner.num_matches", self.num_matches)
-        _check_int("refiner.window", self.window, 3)
+        check_int(self.num_matches, "refiner.num_matches", min=1)
+        check_int(self.window, "refiner.window", min=3)
         if self.window % 2 == 0:
             raise ValueError(f"refiner.window: expected an odd int >= 3, got {self.window}")
-        _check_int("refiner.nhead", self.nhead)
-        _check_int("refiner.cnn_channels", self.cnn_channels, 4)
-        _check_int("refiner.hidden", self.hidden)
-        _check_int("refiner.zoom_bins", self.zoom_bins, 2)
-        _check_float("refiner.zoom_range", self.zoom_range, 0.0, 0.99)
+        check_int(self.nhead, "refiner.nhead", min=1)
+        check_int(self.cnn_channels, "refiner.cnn_channels", min=4)
+        check_int(self.hidden, "refiner.hidden", min=1)
+        check_int(self.zoom_bins, "refiner.zoom_bins", min=2)
+        check_real(self.zoom_range, "refiner.zoom_range", min=0.0, max=0.99, min_open=True)
 
 
 @dataclass(frozen=True)

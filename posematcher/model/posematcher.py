@@ -312,24 +312,14 @@ class PoseMatcher(nn.Module):
                 if k not in data:
                     raise ValueError(f"{k}: missing key (a precomputed template needs obj_feat_c, obj_feat_f, "
                                      f"obj_pts3d, obj_mask)")
-            cc, cf = self.config.backbone.coarse_dim, self.config.backbone.fine_dim
-            fc = _tensor(data, "obj_feat_c", "[B, M, Cc]", 3)
-            _expect("obj_feat_c", fc, (B, None, cc), "[B, M, Cc]")
-            M = fc.shape[1]
-            if M == 0:
-                raise ValueError(f"obj_feat_c: empty point cloud (M = 0) in {list(fc.shape)}")
-            pts = _tensor(data, "obj_pts3d", "[B, M, 3]", 3)
-            _expect("obj_pts3d", pts, (B, M, 3), "[B, M, 3]")
+            fc, pts, om = self._check_object_points(data, B)
+            M, cf = fc.shape[1], self.config.backbone.fine_dim
             ff = None
             if data.get("obj_feat_f") is not None:
                 ff = _tensor(data, "obj_feat_f", "[B, M, Cf]", 3)
                 _expect("obj_feat_f", ff, (B, M, cf), "[B, M, Cf]")
             elif self.fine_matcher is not None:
                 raise ValueError("obj_feat_f: missing key (float [B, M, Cf]; the fine matcher needs it)")
-            om = None
-            if data.get("obj_mask") is not None:
-                om = _tensor(data, "obj_mask", "[B, M]", 2, "bool")
-                _expect("obj_mask", om, (B, M), "[B, M]")
             out.update(feat_c_o=fc, feat_f_o=ff, pts3d=pts, mask=om, mask_key="obj_mask")
             if data.get("obj_cache") is not None:
                 out["obj_cache"] = self._check_cache(data["obj_cache"], data)
@@ -405,9 +395,20 @@ class PoseMatcher(nn.Module):
         for k in ("obj_feat_c", "obj_pts3d"):
             if data.get(k) is None:
                 raise ValueError(f"{k}: missing key (encode_object needs the precomputed obj_feat_c, obj_pts3d)")
-        cc = self.config.backbone.coarse_dim
+        fc, pts, om = self._check_object_points(data, None)
+        B, M = fc.shape[:2]
+        mask = torch.ones(B, M, dtype=torch.bool, device=fc.device) if om is None else om
+        dev = fc.device.type  # forward encodes the points in the query features' dtype
+        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else self.pe3d.mlp[0].weight.dtype
+        cache = self._encode_object(fc.to(dt), pts, mask)
+        cache["source"] = (data["obj_feat_c"], data["obj_pts3d"], data.get("obj_mask"))
+        return cache
+
+    def _check_object_points(self, data: Mapping[str, Any], B: int | None) -> tuple:
+        """``(obj_feat_c [B, M, Cc], obj_pts3d [B, M, 3], obj_mask [B, M] bool or None)`` of a precomputed object
+        (``B`` None: any batch size), each checked (ValueError naming the key and the expected shape)."""
         fc = _tensor(data, "obj_feat_c", "[B, M, Cc]", 3)
-        _expect("obj_feat_c", fc, (None, None, cc), "[B, M, Cc]")
+        _expect("obj_feat_c", fc, (B, None, self.config.backbone.coarse_dim), "[B, M, Cc]")
         B, M = fc.shape[:2]
         if M == 0:
             raise ValueError(f"obj_feat_c: empty point cloud (M = 0) in {list(fc.shape)}")
@@ -417,12 +418,7 @@ class PoseMatcher(nn.Module):
         if data.get("obj_mask") is not None:
             om = _tensor(data, "obj_mask", "[B, M]", 2, "bool")
             _expect("obj_mask", om, (B, M), "[B, M]")
-        mask = torch.ones(B, M, dtype=torch.bool, device=fc.device) if om is None else om
-        dev = fc.device.type  # forward encodes the points in the query features' dtype
-        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else self.pe3d.mlp[0].weight.dtype
-        cache = self._encode_object(fc.to(dt), pts, mask)
-        cache["source"] = (data["obj_feat_c"], data["obj_pts3d"], data.get("obj_mask"))
-        return cache
+        return fc, pts, om
 
     def cache_is_current(self, cache: Mapping[str, Any]) -> bool:
         """Whether an :meth:`encode_object` cache still fits this model (same weights and ``use_kernels``)."""

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 
 __all__ = ["TrainConfig", "PRESETS", "PRECISIONS", "RESUME_MUTABLE"]
 
+from ..checks import check_int, check_real
 from ..grid import check_crop_size
 from ..ops.cpu import PRECISIONS
 
@@ -35,17 +35,6 @@ RESUME_MUTABLE = frozenset({"data", "out", "num_workers", "progress", "threads",
                             "keep_last", "log_every", "device", "val_data", "val_every", "val_max_samples",
                             "val_batch_size", "pnp_reproj_px", "pnp_iterations",
                             "precision"})
-
-
-def _int(name: str, v: Any, lo: int = 0) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
-
-
-def _float(name: str, v: Any, lo: float, hi: float = math.inf, lo_open: bool = False) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-    if not ok or not (lo < v if lo_open else lo <= v) or not v <= hi:
-        raise ValueError(f"{name}: expected a float in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -169,23 +158,23 @@ class TrainConfig:
                 raise TypeError(f"{name}: expected a path string, got {type(getattr(self, name)).__name__}")
         for name in ("epochs", "queries_per_object", "points_per_template", "batch_size", "lr_ref_batch",
                      "log_every", "val_batch_size", "keep_last", "pnp_iterations"):
-            _int(name, getattr(self, name), 1)
+            check_int(getattr(self, name), name, min=1)
         for name in ("max_steps", "seed", "num_workers", "threads", "ckpt_every", "val_every", "val_max_samples",
                      "extra_templates"):
-            _int(name, getattr(self, name), 0)
+            check_int(getattr(self, name), name, min=0)
         check_crop_size(self.crop, "crop")
-        _float("lr", self.lr, 0.0, lo_open=True)
-        _float("weight_decay", self.weight_decay, 0.0)
-        _float("warmup", self.warmup, 0.0, 1.0)
-        _float("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
-        _float("grad_clip", self.grad_clip, 0.0)
-        _float("refine_weight", self.refine_weight, 0.0)
-        _float("ckpt_minutes", self.ckpt_minutes, 0.0)
-        _float("val_fraction", self.val_fraction, 0.0, 0.9)
-        _float("pnp_reproj_px", self.pnp_reproj_px, 0.0, lo_open=True)
-        _float("inplane_rot_deg", self.inplane_rot_deg, 0.0, 180.0)
-        _float("prune_weight", self.prune_weight, 0.0)
-        _float("extra_max_deg", self.extra_max_deg, 0.0, 180.0, lo_open=True)
+        check_real(self.lr, "lr", min=0.0, min_open=True)
+        check_real(self.weight_decay, "weight_decay", min=0.0)
+        check_real(self.warmup, "warmup", min=0.0, max=1.0)
+        check_real(self.min_lr_ratio, "min_lr_ratio", min=0.0, max=1.0)
+        check_real(self.grad_clip, "grad_clip", min=0.0)
+        check_real(self.refine_weight, "refine_weight", min=0.0)
+        check_real(self.ckpt_minutes, "ckpt_minutes", min=0.0)
+        check_real(self.val_fraction, "val_fraction", min=0.0, max=0.9)
+        check_real(self.pnp_reproj_px, "pnp_reproj_px", min=0.0, min_open=True)
+        check_real(self.inplane_rot_deg, "inplane_rot_deg", min=0.0, max=180.0)
+        check_real(self.prune_weight, "prune_weight", min=0.0)
+        check_real(self.extra_max_deg, "extra_max_deg", min=0.0, max=180.0, min_open=True)
         if (not isinstance(self.betas, tuple) or len(self.betas) != 2
                 or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in self.betas)):
             raise ValueError(f"betas: expected a tuple of two floats in [0, 1), got {self.betas!r}")
