@@ -18,7 +18,7 @@ points still kept after each pruning and the fraction of matchable cells whose m
   whole template: the best the retrieval could do);
 - ``second_pass``: the pass over the points of those retrieved views.
 
-    python scripts/pruning_recall.py --bop data/val_bench --out docs/results/pruning_recall.json \
+    python scripts/pruning_recall.py --bop data/val_bench --out docs/results/pruning_recall_xfpd.json \
         [--weights W] [--max-queries 5] [--templates DIR]
 """
 from __future__ import annotations

@@ -5,8 +5,8 @@
 
 e.g. (docs/training.md):
 
-    python scripts/train_curves.py --window 345 train_runs/s6A/log_every10.csv:A:loss_c,loss_p \\
-        train_runs/s6B/log_every10.csv:B:loss_c posematcher/weights/cpu_small.log_every100.csv:shipped:loss_c
+    python scripts/train_curves.py --window 345 train_runs/smallanyroll/log_every10.csv:A:loss_c,loss_p \\
+        train_runs/smallclean/log_every10.csv:B:loss_c posematcher/weights/cpu_small.log_every100.csv:shipped:loss_c
 
 A window holds the logged rows with lo < step <= hi (every 10th or every 100th step of each run, as committed); the
 table stops at the shortest log.

@@ -1,5 +1,5 @@
 """How well the estimator's retrieval stage finds the reference view and the roll of a query, before any pose:
-the recall figures of the retrieval designs' ablation (``docs/training.md``, "Retrieval").
+the recall figures of the retrieval designs' ablation (``docs/pipeline.md``, "Retrieval designs").
 
 A candidate of :meth:`PoseEstimator.retrieve <posematcher.pose.PoseEstimator.retrieve>` (a query rotation and a
 template roll, with the views its second pass gets) *finds the view* when one of those views has its optical axis
