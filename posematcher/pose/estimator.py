@@ -1,23 +1,29 @@
 """One-shot pose estimation of a query image against an object :class:`~posematcher.pose.Template`.
 
-Pipeline of :meth:`PoseEstimator.estimate` (timings of each stage in ``PoseResult.timings``, milliseconds):
+:meth:`PoseEstimator.estimate` is the list of its stages (:data:`STAGES`; each a ``_stage_<name>`` method, a
+dict in and out, timed by :func:`timed` into ``PoseResult.timings``, milliseconds):
 
-1. ``crop``: box zoom-in (CDPN style, as in training): the square ``bbox`` (or the whole image) padded by
-   ``crop_pad`` is resized to ``crop_size``; ``K`` is updated to the crop.
-2. ``model``: the network on the crop against the template: backbone, IO-Layers with pruning, coarse matches
-   (fine-refined when the model has the 2D fine matcher and ``refine`` is ``"2d"``).
-3. ``pnp``: EPnP RANSAC + Levenberg-Marquardt on the 2D-3D matches (:func:`~posematcher.pose.solve_pnp`).
-4. ``refine``: 3D refinement (:meth:`PoseMatcher.refine`, centroid offset + zoom) of the PnP pose.
-5. The translation of the chosen pose times ``depth_calibration`` (the weights' calibration of their depth bias;
-   1 = off).
+1. ``hypotheses`` (timing ``crop``): box zoom-in (CDPN style, as in training): the square ``bbox`` (or the whole
+   image) padded by ``crop_pad`` is resized to ``crop_size``, ``K`` updated to the crop; one rotated copy of the
+   crop per query rotation of ``rotations``.
+2. ``match`` (``model``, ``retrieval_pass1``): the network on the crops against the template: backbone,
+   IO-Layers with pruning, coarse matches (fine-refined when the model has the 2D fine matcher and ``refine`` is
+   ``"2d"``); with view retrieval a first pass ranks the candidates and the second matches their best views.
+3. ``solve`` (``pnp``, ``refine``): per candidate :func:`solve_matches` (EPnP RANSAC + Levenberg-Marquardt,
+   :func:`~posematcher.pose.solve_pnp`; shared with the SIFT baseline), then the 3D refinement
+   (:meth:`PoseMatcher.refine`, centroid offset + zoom) of the PnP pose.
+4. ``select`` (``roll_refine``, ``pnp``): the candidate with the most PnP inliers (ties: more matches), after the
+   roll refinement's results joined them; merged with the runner-up when their poses agree.
+5. ``calibrate``: the translation of the chosen pose times ``depth_calibration`` (the weights' calibration of
+   their depth bias; 1 = off).
 
-With several in-plane ``rotations`` (hypotheses of the query's roll relative to the reference views), stages 2-4
-run once per hypothesis on the crop rotated about its centre -- the view of the camera rolled about its optical
-axis (:func:`~posematcher.data.geometry.inplane_rotation`), so the pose of each is exact -- and the hypothesis
-with the most PnP inliers wins (ties: more matches); its pose is rolled back to the query camera.  The
-template's object cache is shared by all hypotheses.  A template with rotated copies of its reference crops
-(``Template.rotations``) adds the template's roll to each hypothesis: with view retrieval a second-pass candidate
-is a (query rotation, roll) pair, and its second pass matches that roll's best views.
+With several in-plane ``rotations`` (hypotheses of the query's roll relative to the reference views), the stages
+``match`` and ``solve`` run once per hypothesis on the crop rotated about its centre -- the view of the camera
+rolled about its optical axis (:func:`~posematcher.data.geometry.inplane_rotation`), so the pose of each is exact
+-- and the hypothesis with the most PnP inliers wins (ties: more matches); its pose is rolled back to the query
+camera. The template's object cache is shared by all hypotheses. A template with rotated copies of its reference
+crops (``Template.rotations``) adds the template's roll to each hypothesis: with view retrieval a second-pass
+candidate is a (query rotation, roll) pair, and its second pass matches that roll's best views.
 
 The settings are an :class:`~posematcher.pose.config.EstimatorConfig`: its defaults, then those recorded with the
 weights (the settings the run was validated with), then the keywords given (:meth:`EstimatorConfig.for_model`).
@@ -36,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -51,8 +58,8 @@ from .pnp import MIN_MATCHES, solve_pnp
 from .template import Template
 from .views import check_rgb
 
-__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "check_bbox", "zoom_crop",
-           "solve_matches"]
+__all__ = ["PoseResult", "EstimatorConfig", "PoseEstimator", "REFINE_MODES", "PRECISIONS", "STAGES", "check_bbox",
+           "zoom_crop", "solve_matches", "timed"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +125,19 @@ def zoom_crop(rgb: np.ndarray, K: np.ndarray, bbox, size: int, pad: float):
     return crop_view(rgb, K, box, (size, size))
 
 
+STAGES = ("hypotheses", "match", "solve", "select", "calibrate")   # PoseEstimator.estimate, in order
+
+
+@contextmanager
+def timed(timings: dict[str, float], key: str):
+    """Adds the milliseconds the ``with`` block takes to ``timings[key]``: the one way a stage times itself."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] = timings.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
 def _crop_tensor(crop: np.ndarray) -> torch.Tensor:
     """A uint8 ``[S, S, 3]`` crop as the network's float ``[1, 3, S, S]`` image in [0, 1]."""
     return torch.from_numpy(crop).permute(2, 0, 1)[None].float().div_(255.0)
@@ -177,10 +197,10 @@ def solve_matches(kp_crop: np.ndarray, pts3d: np.ndarray, conf: np.ndarray, K_cr
     if n < MIN_MATCHES:
         timings.setdefault("pnp", 0.0)
         return _failure(f"only {n} matches (PnP needs >= {MIN_MATCHES})", n, matches, timings)
-    t0 = time.perf_counter()
-    p = solve_pnp(kp_crop, pts3d, K_crop, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed,
-                  robust_px=getattr(cfg, "robust_px", 0.0))
-    timings["pnp"] = (time.perf_counter() - t0) * 1e3
+    timings["pnp"] = 0.0
+    with timed(timings, "pnp"):
+        p = solve_pnp(kp_crop, pts3d, K_crop, cfg.reproj_px, cfg.ransac_iters, cfg.ransac_confidence, seed=cfg.seed,
+                      robust_px=getattr(cfg, "robust_px", 0.0))
     matches["inliers"] = p.inliers
     if not p.ok:
         return _failure(p.reason, n, matches, timings)
@@ -262,63 +282,98 @@ class PoseEstimator:
     # ---- the pipeline ------------------------------------------------------------------------------------
     def estimate(self, image, K, bbox=None) -> PoseResult:
         """Pose of the template's object in ``image`` (RGB uint8 ``[H, W, 3]``, float in [0, 1], or a torch
-        ``[3, H, W]`` tensor) with intrinsics ``K [3, 3]`` inside ``bbox = [x, y, w, h]`` (None: whole image)."""
+        ``[3, H, W]`` tensor) with intrinsics ``K [3, 3]`` inside ``bbox = [x, y, w, h]`` (None: whole image).
+
+        The stages (:data:`STAGES`), each a method taking and returning a dict (the state so far, the keys it adds)
+        and timing itself into ``state["timings"]`` through :func:`timed`:
+        ``hypotheses`` (the crop and its rotated copies) -> ``match`` (the network: retrieval first pass,
+        second passes) -> ``solve`` (PnP and 3D refinement per candidate) -> ``select`` (rank, roll refinement,
+        merge) -> ``calibrate`` (the depth calibration)."""
         t_all = time.perf_counter()
-        rgb = check_rgb(image)
-        K = check_K(K)
-        cfg = self.config
-        tm: dict[str, float] = {}
-        _, Kc, A, hyps = self._hypotheses(rgb, K, bbox, tm)
+        state: dict[str, Any] = {"rgb": check_rgb(image), "K": check_K(K), "bbox": bbox, "timings": {}}
+        for name in STAGES:
+            state.update(getattr(self, f"_stage_{name}")(state))
+        best = state["best"]
+        best.timings.clear()
+        best.timings.update(state["timings"])
+        best.timings["hypotheses"] = float(len(self.config.rotations))
+        best.timings["total"] = (time.perf_counter() - t_all) * 1e3
+        return best
+
+    def _stage_hypotheses(self, s: dict) -> dict:
+        """``rgb``, ``K``, ``bbox`` -> ``Kc`` (the crop's intrinsics), ``A [2, 3]`` (image -> crop pixels),
+        ``hyps``: per query rotation ``(degrees, crop uint8 [S, S, 3], K_crop, A, Rz [3, 3] or None)``."""
+        _, Kc, A, hyps = self._hypotheses(s["rgb"], s["K"], s["bbox"], s["timings"])
+        return {"Kc": Kc, "A": A, "hyps": hyps}
+
+    def _stage_match(self, s: dict) -> dict:
+        """``hyps`` -> ``jobs`` (the second pass's candidates: ``(hypothesis index, template roll or None)``),
+        ``nets`` (per job the network's matches: the arguments of :meth:`_pose`), ``scores`` (per hypothesis the
+        first pass's :meth:`view_scores`, or None without ranking).  Timings ``model``, ``retrieval_pass1``."""
+        hyps, tm = s["hyps"], s["timings"]
         first: list = [None] * len(hyps)
-        # (query hypothesis, template roll): the candidates of the second pass; roll None = any view
+        scores: list | None = None
         jobs: list[tuple[int, int | None]] = [(j, None) for j in range(len(hyps))]
         if self._ranks_candidates(len(hyps)):
-            t0 = time.perf_counter()
-            first, scores, ranked = self._retrieve(hyps)
+            with timed(tm, "retrieval_pass1"):
+                first, scores, ranked = self._retrieve(hyps)
+            tm["model"] = tm["retrieval_pass1"]                     # pass 1 is network time too
             jobs = sorted((j, r) for _, j, r in ranked)
-            tm["retrieval_pass1"] = tm["model"] = (time.perf_counter() - t0) * 1e3   # pass 1 is network time too
-        # the network of every candidate, then their PnPs: side by side on the torch threads (OpenCV and NumPy
-        # release the GIL; each PnP seeds its own thread's RNG, so the results are those of a sequential run)
         nets = [self._network(hyps[j][1], hyps[j][2], hyps[j][3], first[j], roll) for j, roll in jobs]
-        t0 = time.perf_counter()
-        workers = 1 if cfg.refine == "3d" else min(len(nets), torch.get_num_threads())
-        if workers > 1:
-            with ThreadPoolExecutor(workers) as ex:
-                poses = list(ex.map(lambda a: self._pose(*a), nets))
-        else:
-            poses = [self._pose(*a) for a in nets]
-        wall_pnp = (time.perf_counter() - t0) * 1e3
+        return {"jobs": jobs, "nets": nets, "scores": scores}
+
+    def _stage_solve(self, s: dict) -> dict:
+        """``nets``, ``jobs``, ``hyps`` -> ``results``: per job its :class:`PoseResult` in the query camera (PnP, 3D
+        refinement).  Side by side on the torch threads without the 3D refinement (OpenCV and NumPy release the
+        GIL; each PnP seeds its own thread's RNG, so the results are those of a sequential run).  Timings
+        ``pnp`` (the stage's wall time when parallel), ``refine``, and each candidate's network time."""
+        nets, tm = s["nets"], s["timings"]
+        workers = 1 if self.config.refine == "3d" else min(len(nets), torch.get_num_threads())
+        wall: dict[str, float] = {}
+        with timed(wall, "pnp"):
+            if workers > 1:
+                with ThreadPoolExecutor(workers) as ex:
+                    poses = list(ex.map(lambda a: self._pose(*a), nets))
+            else:
+                poses = [self._pose(*a) for a in nets]
         results = []
-        for (j, roll), res in zip(jobs, poses):
-            deg, _, _, _, Rz = hyps[j]
+        for (j, _), res in zip(s["jobs"], poses):
+            deg, _, _, _, Rz = s["hyps"][j]
             if Rz is not None:
                 res = _roll_back(res, Rz, deg)
             for key, v in res.timings.items():
                 tm[key] = tm.get(key, 0.0) + v
             results.append(res)
         if workers > 1:
-            tm["pnp"] = wall_pnp            # the stage's wall time, not the sum of its parallel calls
-        order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)   # stable: first wins
+            tm["pnp"] = wall["pnp"]         # the stage's wall time, not the sum of its parallel calls
+        return {"results": results}
+
+    def _stage_select(self, s: dict) -> dict:
+        """``results`` (and ``jobs``, ``scores``) -> ``best``: the candidate with a pose, the most PnP inliers,
+        then the most matches (stable: the first wins), after the roll refinement's results joined them
+        (``roll_refine``) and merged with the runner-up when their poses agree (``merge_deg``); its
+        ``candidates`` list every candidate best first.  Timings ``roll_refine``, ``pnp`` (the merge's PnP)."""
+        cfg, tm = self.config, s["timings"]
+        results, jobs = list(s["results"]), list(s["jobs"])
+        order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)
         if cfg.roll_refine and self._retrieval and self._n_rolls > 1 and results[order[0]].ok:
-            t0 = time.perf_counter()
-            j, roll = jobs[order[0]]
-            extra = self._roll_refined(rgb, Kc, A, scores[j], roll, results[order[0]])
-            tm["roll_refine"] = (time.perf_counter() - t0) * 1e3
+            with timed(tm, "roll_refine"):
+                j, roll = jobs[order[0]]
+                extra = self._roll_refined(s["rgb"], s["Kc"], s["A"], s["scores"][j], roll, results[order[0]])
             if extra:
                 results += extra
                 jobs += [(j, roll)] * len(extra)
                 order = sorted(range(len(results)), key=lambda i: _rank(results[i]), reverse=True)
         best = dataclasses.replace(results[order[0]], candidates=tuple(_candidate(results[i]) for i in order))
         if len(order) > 1 and cfg.merge_deg > 0 and cfg.refine != "3d":
-            t0 = time.perf_counter()
-            best = self._merge(best, results[order[1]], K, float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
-            tm["pnp"] = tm.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
-        best = self._calibrated(best)
-        best.timings.clear()
-        best.timings.update(tm)
-        best.timings["hypotheses"] = float(len(cfg.rotations))
-        best.timings["total"] = (time.perf_counter() - t_all) * 1e3
-        return best
+            with timed(tm, "pnp"):
+                A = s["A"]
+                best = self._merge(best, results[order[1]], s["K"], float(np.sqrt(abs(np.linalg.det(A[:, :2])))))
+        return {"best": best}
+
+    def _stage_calibrate(self, s: dict) -> dict:
+        """``best`` -> ``best`` with its translation times ``depth_calibration`` (``R_init, t_init`` stay)."""
+        return {"best": self._calibrated(s["best"])}
 
     def retrieve(self, image, K, bbox=None) -> list[dict]:
         """The retrieval stage alone: the candidates that :meth:`estimate` sends on to the second pass, best
@@ -339,17 +394,16 @@ class PoseEstimator:
         """``(crop, K_crop, A, hyps)``: the box zoom-in and, per query rotation of ``rotations``, ``(degrees, crop,
         K_crop, image -> crop affine, Rz or None)`` (adds the ``crop`` time to ``tm``)."""
         cfg = self.config
-        t0 = time.perf_counter()
         S = cfg.crop_size
-        crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
         hyps = []
-        for deg in cfg.rotations:
-            if float(deg) % 360.0 == 0.0:
-                hyps.append((0.0, crop, Kc, A, None))
-            else:
-                crop_r, Kr, Arot, Rz = roll_crop(rgb, Kc, A, float(deg), (S, S))
-                hyps.append((float(deg), crop_r, Kr, Arot, Rz))
-        tm["crop"] = tm.get("crop", 0.0) + (time.perf_counter() - t0) * 1e3
+        with timed(tm, "crop"):
+            crop, Kc, A = zoom_crop(rgb, K, bbox, S, cfg.crop_pad)
+            for deg in cfg.rotations:
+                if float(deg) % 360.0 == 0.0:
+                    hyps.append((0.0, crop, Kc, A, None))
+                else:
+                    crop_r, Kr, Arot, Rz = roll_crop(rgb, Kc, A, float(deg), (S, S))
+                    hyps.append((float(deg), crop_r, Kr, Arot, Rz))
         return crop, Kc, A, hyps
 
     def _n_candidates(self, n_hyps: int) -> int:
@@ -462,12 +516,21 @@ class PoseEstimator:
         the camera ``K_crop`` describes."""
         cfg = self.config
         tm: dict[str, float] = {}
-        t0 = time.perf_counter()
+        with timed(tm, "model"):
+            tidx, kp_c, pts, conf, pred = self._network_matches(crop, pred1, roll, sel, tm)
+        return kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None
+
+    def _network_matches(self, crop, pred1, roll, sel, tm) -> tuple:
+        """:meth:`_network`'s work: ``(template indices, keypoints [N, 2] crop pixels, 3D points, confidences, the
+        network's output)``; the first pass's time in ``tm["retrieval_pass1"]`` with view retrieval."""
+        cfg = self.config
         feats = None
         if sel is None:
-            pred = self._first_pass(crop) if pred1 is None else pred1
+            first: dict[str, float] = {}
+            with timed(first, "retrieval_pass1"):
+                pred = self._first_pass(crop) if pred1 is None else pred1
             if self._retrieval:
-                tm["retrieval_pass1"] = (time.perf_counter() - t0) * 1e3
+                tm.update(first)
                 sel = self.retrieve_points(pred, cfg.retrieval_views, roll)
                 feats = pred.get("backbone_feats")        # the crop's backbone output from pass 1
         if sel is not None:
@@ -497,8 +560,7 @@ class PoseEstimator:
         conf = pred["match_conf"].float().numpy().astype(np.float64)
         tidx = pred["match_idx_o"]
         tidx = (tidx if sel is None else sel[tidx]).numpy()
-        tm["model"] = (time.perf_counter() - t0) * 1e3
-        return kp_c, pts, conf, Kc, A, tidx, tm, pred if cfg.refine == "3d" else None
+        return tidx, kp_c, pts, conf, pred
 
     def view_scores(self, pred: dict) -> torch.Tensor:
         """``[V]`` float: each reference view's summed ``obj_score`` over its points kept by the pruning (a
@@ -583,9 +645,8 @@ class PoseEstimator:
         A = np.array([[1.0, 0, 0], [0, 1.0, 0]]) if A is None else np.asarray(A, np.float64)
         tidx = np.full(len(kp), -1, np.int64) if template_idx is None else np.asarray(template_idx, np.int64)
         tm: dict[str, float] = {}
-        t0 = time.perf_counter()
-        res = self._calibrated(self._pose(kp, X, c, check_K(K_crop, "K_crop"), A, tidx, tm, None))
-        res.timings["total"] = (time.perf_counter() - t0) * 1e3
+        with timed(tm, "total"):
+            res = self._calibrated(self._pose(kp, X, c, check_K(K_crop, "K_crop"), A, tidx, tm, None))
         return res
 
     def _calibrated(self, res: PoseResult) -> PoseResult:
@@ -600,16 +661,18 @@ class PoseEstimator:
         """:func:`solve_matches`, then the 3D refinement of its pose with the network's output ``pred`` (None:
         none)."""
         res = solve_matches(kp, pts, conf, Kc, A, tidx, self.config, tm)
-        t0 = time.perf_counter()
-        if res.ok and pred is not None:
-            with torch.inference_mode(), self._autocast():
-                r = self.model.refine(pred, torch.from_numpy(Kc).float()[None], torch.from_numpy(res.R).float()[None],
-                                      torch.from_numpy(res.t).float()[None])
-            t_ref = r["t_refined"][0].double().numpy()
-            # no valid re-projected match: the refiner's output is meaningless, keep the PnP pose
-            if bool(r["ref_valid"][0].any()) and np.isfinite(t_ref).all() and t_ref[2] > 0:
-                res = dataclasses.replace(res, t=t_ref)
-        tm["refine"] = (time.perf_counter() - t0) * 1e3 if res.ok else 0.0
+        tm["refine"] = 0.0
+        if res.ok:
+            with timed(tm, "refine"):
+                if pred is not None:
+                    with torch.inference_mode(), self._autocast():
+                        r = self.model.refine(pred, torch.from_numpy(Kc).float()[None],
+                                              torch.from_numpy(res.R).float()[None],
+                                              torch.from_numpy(res.t).float()[None])
+                    t_ref = r["t_refined"][0].double().numpy()
+                    # no valid re-projected match: the refiner's output is meaningless, keep the PnP pose
+                    if bool(r["ref_valid"][0].any()) and np.isfinite(t_ref).all() and t_ref[2] > 0:
+                        res = dataclasses.replace(res, t=t_ref)
         return res
 
     def estimate_batch(self, queries: Iterable[Mapping[str, Any] | Sequence], progress: bool = True,

@@ -75,6 +75,42 @@ class TestInjectedMatches:
         assert np.abs(res.matches["kpts2d"] - uv).max() < 0.05        # matches are reported in image pixels
         assert set(res.timings) >= {"crop", "model", "pnp", "refine", "total"}
 
+    def test_estimate_is_its_named_stages_in_order(self, model, template, monkeypatch):
+        """estimate runs STAGES in order; each stage sees what the earlier ones added, and the result is the last
+        stage's ``best``."""
+        from posematcher.pose.estimator import STAGES
+
+        X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template)
+        kc = (X @ R.T + t) @ Kc.T
+        est.model = _Planted(kc[:, :2] / kc[:, 2:], X)
+        seen = []
+        for name in STAGES:
+            real = getattr(PoseEstimator, f"_stage_{name}")
+
+            def spy(self, state, real=real, name=name):
+                out = real(self, state)
+                seen.append((name, set(state), out))
+                return out
+            monkeypatch.setattr(PoseEstimator, f"_stage_{name}", spy)
+        res = est.estimate(image, K, bbox)
+        assert [n for n, _, _ in seen] == list(STAGES) == ["hypotheses", "match", "solve", "select", "calibrate"]
+        keys = {n: k for n, k, _ in seen}
+        assert {"Kc", "A", "hyps"} <= keys["match"] and {"jobs", "nets", "scores"} <= keys["solve"]
+        assert "results" in keys["select"] and "best" in keys["calibrate"]
+        assert seen[-1][2]["best"] is res and res.ok
+
+    def test_timed_adds_the_block_s_milliseconds(self, monkeypatch):
+        from posematcher.pose import estimator as E
+
+        clock = iter([10.0, 10.25, 20.0, 20.5])
+        monkeypatch.setattr(E.time, "perf_counter", lambda: next(clock))
+        tm = {"pnp": 1.0}
+        with E.timed(tm, "pnp"):
+            pass
+        with E.timed(tm, "crop"):
+            pass
+        assert tm == {"pnp": 251.0, "crop": 500.0}
+
     def test_depth_calibration_scales_the_final_translation(self, model, template):
         """depth_calibration: the final t times the factor (R unchanged); R_init, t_init keep PnP's pose."""
         X, R, t, uv, bbox, est, image, Kc, A = _posed_scene(model, template)
