@@ -268,14 +268,23 @@ def add_train_summary(sub) -> None:
 # ---------------------------------------------------------------------------------------- build-template
 
 def add_build_template(sub) -> None:
-    p = sub.add_parser("build-template", help="build an object's template from posed reference views (BOP)",
+    p = sub.add_parser("build-template", help="build an object's template from posed reference views or a CAD mesh",
                        description="Samples up to --points keypoints over the masks of the reference views of "
-                                   "an object (a BOP split with depth and mask_visib: our make-benchmark `train`, "
-                                   "or a BOP dataset's training images), extracts their coarse and fine features "
-                                   "with the network and back-projects them; writes a safetensors template.")
-    p.add_argument("--bop", required=True, help="BOP dataset folder")
-    p.add_argument("--obj-id", type=int, required=True, help="object id")
-    p.add_argument("--split", default="train", help="reference split (default: train)")
+                                   "an object, extracts their coarse and fine features with the network and "
+                                   "back-projects them; writes a safetensors template. The views come from a BOP "
+                                   "split with depth and mask_visib (--bop, --obj-id: our make-benchmark `train`, or "
+                                   "a BOP dataset's training images) or are rendered from a mesh (--mesh: OBJ with "
+                                   "its MTL and texture, PLY with vertex colours or a texture, GLB, ...).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bop", help="BOP dataset folder")
+    src.add_argument("--mesh", help="a mesh file of the object (onboarding from CAD: its reference views are "
+                                    "rendered on a sphere of view directions)")
+    p.add_argument("--obj-id", type=int, default=None, help="object id (required with --bop; with --mesh it is "
+                                                            "only recorded, default 0)")
+    p.add_argument("--split", default="train", help="reference split of --bop (default: train)")
+    p.add_argument("--views", type=int, default=100, help="views rendered from --mesh (default 100)")
+    p.add_argument("--units", choices=("auto", "mm", "cm", "m"), default="auto",
+                   help="the length unit of --mesh (default auto: from its extent, with a note saying what was read)")
     p.add_argument("--out", required=True, help="output .safetensors file")
     add_config_flags(p, TemplateConfig, "tpl_")
     p.add_argument("--no-progress", action="store_true")
@@ -284,19 +293,31 @@ def add_build_template(sub) -> None:
 
 
 def _run_build_template(args) -> int:
+    import time
+
     from posematcher.model.config import network_overrides
     from posematcher.pose import ReferenceViews, build_template
 
     _threads(args)
-    views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
+    t0 = time.perf_counter()
+    if args.mesh is not None:
+        views = ReferenceViews.from_mesh(args.mesh, args.views, units=args.units,
+                                         obj_id=0 if args.obj_id is None else args.obj_id,
+                                         progress=not args.no_progress)
+        what = f"{len(views)} views rendered from {args.mesh} in {views.render_seconds:.1f} s"
+    else:
+        if args.obj_id is None:
+            raise InputError("--obj-id: the object id is needed with --bop")
+        views = ReferenceViews.from_bop(args.bop, args.obj_id, args.split)
+        what = f"object {args.obj_id} of {args.bop}"
     tpl = build_template(views, weights=args.weights, use_kernels=not args.no_kernels,
                          overrides=network_overrides(grayscale=args.grayscale, layer=args.layer) or None,
                          progress=not args.no_progress, **config_overrides(args, TemplateConfig, "tpl_"))
     tpl.save(args.out)
     n_rot = len(tpl.rotations)
-    print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views // n_rot} of {len(views)} views of object "
-          f"{args.obj_id}" + (f" x {n_rot} rotated copies" if n_rot > 1 else "")
-          + f" in {tpl.meta['seconds']} s (weights {tpl.weights_id})")
+    print(f"wrote {args.out}: {tpl.num_points} points from {tpl.num_views // n_rot} of {len(views)} views ({what})"
+          + (f" x {n_rot} rotated copies" if n_rot > 1 else "")
+          + f"; onboarding {time.perf_counter() - t0:.1f} s (weights {tpl.weights_id})")
     return 0
 
 
@@ -317,7 +338,8 @@ def add_config_flags(p, cls, dest_prefix: str) -> None:
         elif isinstance(d, bool):
             kw.update(type=_bool, metavar="true|false")
         elif isinstance(d, tuple):
-            kw.update(type=_angles_or_none if d == () else _angles, metavar="DEG,DEG,..." + ("|none" if d == () else ""))
+            kw.update(type=_angles_or_none if d == () else _angles,
+                      metavar="DEG,DEG,..." + ("|none" if d == () else ""))
         else:
             kw["type"] = type(d)
         shown = ("none" if d == () else ",".join(f"{a:g}" for a in d)) if isinstance(d, tuple) else \
@@ -423,6 +445,11 @@ def add_evaluate(sub) -> None:
     p.add_argument("--ref-split", default="train", help="reference views split (default: train)")
     p.add_argument("--objects", default=None, help="comma-separated object ids (or names); default: all")
     p.add_argument("--method", choices=("posematcher", "sift"), default="posematcher")
+    p.add_argument("--onboarding", choices=("refs", "mesh"), default="refs",
+                   help="templates from the reference split (refs, default) or from views rendered from the "
+                        "dataset's models/ meshes (mesh: BOP's model-based setting)")
+    p.add_argument("--onboarding-views", type=int, default=100,
+                   help="views rendered per mesh with --onboarding mesh (default 100)")
     p.add_argument("--out", default=None, help="output folder (default: runs/eval_<method>)")
     p.add_argument("--max-queries", type=int, default=None, help="at most this many queries per object")
     p.add_argument("--detections", default=None,
@@ -449,7 +476,8 @@ def _run_evaluate(args) -> int:
     out = args.out or f"runs/eval_{args.method}"
     cfg = EvalConfig(method=args.method, split=args.split, ref_split=args.ref_split,
                      objects=args.objects, max_queries=args.max_queries, detections=args.detections,
-                     weights=args.weights, use_kernels=not args.no_kernels,
+                     weights=args.weights, use_kernels=not args.no_kernels, onboarding=args.onboarding,
+                     onboarding_views=args.onboarding_views,
                      estimator=config_overrides(args, EstimatorConfig, "est_"),
                      template=config_overrides(args, TemplateConfig, "tpl_"),
                      prune=args.prune, match_threshold=args.match_threshold, grayscale=args.grayscale,

@@ -3,7 +3,9 @@
 benchmark's camera, image size, spans and view counts: for choosing inference settings (template size, view
 retrieval, match threshold) without looking at the HOPE test objects.
 
-    python scripts/make_val_benchmark.py --objects "ycb,pybullet,random_urdfs/0*" --train-data CACHE \
+From the repository root, with the package installed or ``PYTHONPATH=.`` (the checkout's package):
+
+    PYTHONPATH=. python scripts/make_val_benchmark.py --objects "ycb,pybullet,random_urdfs/0*" --train-data CACHE \
         --out data/val_bench [--queries 10] [--refs 200] [--seed 0] [--val-fraction 0.05] [--plain]
 
 ``--objects`` must be the spec the training cache was rendered from (obj_id k = the k-th object of the spec) and
@@ -17,17 +19,12 @@ way.  ``--plain`` gives every procedurally textured object a texture-poor plain 
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main(argv=None) -> int:
     from posematcher.data.bop import BopDataset
-    from posematcher.data.generate import BENCH_K, BENCH_SIZE
+    from posematcher.data.generate import BENCH_K, BENCH_SIZE, make_benchmark
     from posematcher.data.objects import load_object, select
-    from posematcher.data.generate import make_benchmark
     from posematcher.train.build import split_objects
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,4 +69,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -18,17 +18,16 @@ points still kept after each pruning and the fraction of matchable cells whose m
   whole template: the best the retrieval could do);
 - ``second_pass``: the pass over the points of those retrieved views.
 
-    python scripts/pruning_recall.py --bop data/val_bench --out docs/results/pruning_recall_xfpd.json \
+From the repository root, with the package installed or ``PYTHONPATH=.`` (the checkout's package):
+
+    PYTHONPATH=. python scripts/pruning_recall.py --bop data/val_bench --out docs/results/pruning_recall_xfpd.json \
         [--weights W] [--max-queries 5] [--templates DIR]
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _roll_residual_deg(Rq, view_R):
@@ -61,8 +60,8 @@ def main(argv=None) -> int:
     from posematcher.data.bop import BopDataset
     from posematcher.data.geometry import pairwise_rotation_angles_deg
     from posematcher.data.three_view import query_ground_truth
+    from posematcher.eval.evaluate import cached_template
     from posematcher.pose import PoseEstimator, zoom_crop
-    from scripts._templates import cached_template
     from posematcher.pose.weights import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -91,6 +90,11 @@ def main(argv=None) -> int:
         P = tpl.pts3d.double().numpy()
         vidx = tpl.view_idx.numpy()
         view_R = tpl.view_R.double().numpy()
+        obj = tpl.to_batch()                     # the template as the network's input (the estimator's own)
+        cache = {}
+        if not a.no_whole:                       # the whole-template pass: its object side encoded once
+            with torch.inference_mode():
+                cache = {"obj_cache": model.encode_object(obj)}
         insts = [i for i in test.instances() if i.obj_id == oid][: a.max_queries]
         obj_acc = {n: {"kept": [], "found": []} for n in names}
         for inst in insts:
@@ -113,9 +117,9 @@ def main(argv=None) -> int:
             rows = {}
             if not a.no_whole:
                 with torch.inference_mode():
-                    pred = model({"image": x, **est._obj, **est._object_cache()})
+                    pred = model({"image": x, **obj, **cache})
                 rows["whole"] = _recall(pred, gm, pos)
-            pred1 = est._first_pass(crop)
+            pred1 = est._first_pass(crop)          # the one private call: PoseEstimator has no public first pass
             sub = pred1.get("point_idx")
             sub = np.arange(len(P)) if sub is None else sub.numpy()
             in_sub = np.zeros(len(P), bool)
@@ -126,18 +130,18 @@ def main(argv=None) -> int:
                 rows["first_pass"] = _recall(pred1, gm1, pos1, sub)
             scores = est.view_scores(pred1)
             best = max(est.roll_scores(scores, cfg.retrieval_views), key=lambda c: c[0])[1]
-            top = est._top_views(scores, cfg.retrieval_views, best)[1].numpy()
+            sel = est.retrieve_points(pred1, cfg.retrieval_views, best).numpy()   # the second pass's points
+            top = np.unique(vidx[sel])                                           # and their views
             acc["first_pass"]["roll_right"].append(float(aligned_view[top].any()))
             ang = pairwise_rotation_angles_deg(inst.R[None], view_R)[0]
             acc["first_pass"]["retrieved_deg"].append(float(ang[top].min()))
             acc["first_pass"]["nearest_deg"].append(float(ang.min()))
-            sel = np.flatnonzero(np.isin(vidx, top))
             in_sel = np.zeros(len(P), bool)
             in_sel[sel] = True
             gm2 = gt(aligned & in_sel)
             pos2 = np.unique(gm2[gm2 >= 0])
             if len(pos2):
-                data = {"image": x, **{k: v[:, torch.from_numpy(sel)] for k, v in est._obj.items()}}
+                data = {"image": x, **{k: v[:, torch.from_numpy(sel)] for k, v in obj.items()}}
                 with torch.inference_mode():
                     pred2 = model(data)
                 rows["second_pass"] = _recall(pred2, gm2, pos2, sel)

@@ -2,8 +2,10 @@
 """Records the inference settings chosen on the validation objects in a weights file's metadata, so that
 `PoseEstimator`, `build-template`, `evaluate`, `estimate` and `demo` default to them.
 
-    python scripts/record_inference_settings.py WEIGHTS OUT --set crop_size=192 --set rotations=0,90,180,270 \
-        --match-threshold 0.05
+From the repository root, with the package installed or ``PYTHONPATH=.`` (the checkout's package):
+
+    PYTHONPATH=. python scripts/record_inference_settings.py WEIGHTS OUT --set crop_size=192 \
+        --set rotations=0,90,180,270 --match-threshold 0.05
 
 Keys: posematcher.pose.config.recorded_keys() (the EstimatorConfig and TemplateConfig fields the weights record:
 crop_size, crop_pad, refine, retrieval_views, rotations, ..., template_points, template_crop, template_rotations);
@@ -12,10 +14,6 @@ the values are checked by those classes.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _value(key: str, text: str):

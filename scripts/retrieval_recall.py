@@ -1,9 +1,11 @@
 #!/usr/bin/env python
 """Recall of the estimator's retrieval stage (posematcher.eval.retrieval) on a BOP benchmark, for one or more
 retrieval designs (EstimatorConfig changes as JSON, on top of the weights' settings), with the templates
-``posematcher evaluate`` builds (and caches in ``--templates``):
+``posematcher evaluate`` builds (and caches in ``--templates``).
 
-    python scripts/retrieval_recall.py data/val_bench40 --templates TPL_DIR --json OUT.json \
+From the repository root, with the package installed or ``PYTHONPATH=.`` (the checkout's package):
+
+    PYTHONPATH=. python scripts/retrieval_recall.py data/val_bench40 --templates TPL_DIR --json OUT.json \
         --design grid='{"rotations": [0, 15, 30]}' --design one='{"rotations": [0]}' [--max-queries 40]
 """
 from __future__ import annotations

@@ -7,16 +7,15 @@ symlinks to the source's, so cached templates of the source serve the copy once 
 It bounds what a network gained from having seen the LIBERO texture images (also the HOPE benchmark's query
 backgrounds) in its training backgrounds (docs/training.md).
 
-    python scripts/swap_backgrounds.py SRC_BENCHMARK OUT [--seed 7]
+From the repository root, with the package installed or ``PYTHONPATH=.`` (the checkout's package):
+
+    PYTHONPATH=. python scripts/swap_backgrounds.py SRC_BENCHMARK OUT [--seed 7]
 """
 from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main(argv=None) -> int:

@@ -192,20 +192,6 @@ def textured_benchmark(out, n_refs: int = 30, n_queries: int = 6, size=(320, 240
                                     query_span_px=(150.0, 200.0), seed=seed)
 
 
-# ---- scripts (tests of scripts/*.py) ------------------------------------------------------------------------------
-
-def load_script(name: str):
-    """The module ``scripts/<name>.py`` (scripts are not a package), loaded fresh."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def count_core_calls(monkeypatch):
     """Counts the calls into the compiled kernels from now on (``{function name: calls}``), by wrapping every
     function of the loaded ``posematcher`` core module: a kernel-vs-torch comparison checks with it that the kernel

@@ -1,61 +1,74 @@
-"""The published results tables (README.md, docs/training.md) are generated from committed result files."""
+"""The published results tables (README.md, docs/*.md) are generated from committed result files
+(posematcher.eval.tables; scripts/results_tables.py writes and checks them)."""
 from __future__ import annotations
 
+import fnmatch
 import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
-from tests.factories import load_script
+from posematcher.eval import tables
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
 
 
-
-def _tables():
-    return load_script("results_tables")
+def _documents() -> list[Path]:
+    """The documents scripts/results_tables.py writes the tables of."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 
 def test_tables_match_their_result_files():
-    mod = _tables()
-    specs = mod.specs()
+    specs = tables.read_specs(RESULTS)
     used = set()
-    for doc in mod.DOCS:
+    for doc in _documents():
         text = doc.read_text()
-        assert mod.render(text, specs) == text, f"{doc.name}: a results table differs from docs/results/"
-        used |= {m.group("name") for m in mod._BLOCK.finditer(text)}
-    assert used, "no results table is marked in README.md or docs/training.md"
+        assert tables.render(text, specs, RESULTS) == text, f"{doc.name}: a results table differs from docs/results/"
+        used |= set(tables.marked_tables(text))
+    assert used, "no results table is marked in README.md or docs/*.md"
+
+
+def test_the_script_checks_the_tables():
+    """scripts/results_tables.py check, run as documented (from the root, PYTHONPATH=.): the tables are current."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "scripts/results_tables.py", "check"], cwd=ROOT, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
 
 
 def test_every_table_run_has_a_valid_summary():
     from posematcher.eval.metrics import validate_summary
 
-    mod = _tables()
-    for spec in mod.specs().values():
+    for spec in tables.read_specs(RESULTS).values():
         for _, name in spec["columns"]:
-            s = json.loads((mod.RESULTS / name / "summary.json").read_text())
-            validate_summary(s)
-            run = json.loads((mod.RESULTS / name / "run.json").read_text())
+            validate_summary(tables.load_summary(RESULTS, name))
+            run = json.loads((RESULTS / name / "run.json").read_text())
             assert "/work/" not in json.dumps(run) and run["cpu"], name       # no machine paths; the CPU named
 
 
-def test_a_changed_figure_is_caught(tmp_path, monkeypatch):
-    mod = _tables()
-    spec = next(iter(mod.specs().values()))
-    name = spec["columns"][0][1]
-    text = "<!-- results:t -->\n" + mod.table(spec) + "<!-- /results -->\n"
-    s = mod.load(name)
+def test_a_changed_figure_is_caught(tmp_path):
+    name, spec = next(iter(tables.read_specs(RESULTS).items()))
+    text = f"<!-- results:{name} -->\n" + tables.table(spec, RESULTS) + "<!-- /results -->\n"
+    copy = tmp_path / "results"
+    for _, run in spec["columns"]:
+        shutil.copytree(RESULTS / run, copy / run)
+    assert tables.render(text, {name: spec}, copy) == text
+    run = spec["columns"][0][1]
+    s = tables.load_summary(copy, run)
     k = next(iter(s["objects"]))
     s["objects"][k]["add_s_01d"] = 1.0 - s["objects"][k]["add_s_01d"] + 1e-3 if s["objects"][k]["add_s_01d"] < 0.5 \
         else 0.0
-    monkeypatch.setattr(mod, "load", lambda n: s if n == name else json.loads((mod.RESULTS / n / "summary.json").read_text()))
-    assert mod.render(text, {"t": spec}) != text
+    (copy / run / "summary.json").write_text(json.dumps(s))
+    assert tables.render(text, {name: spec}, copy) != text
 
 
 # ---- every kept result folder is cited, every cited one exists ---------------------------------------------
-from pathlib import Path  # noqa: E402
-import fnmatch  # noqa: E402
-import re  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "docs" / "results"
 CITING = ("README.md", "CHANGELOG.md", "bench/README.md", "posematcher/weights/README.md", "train_runs/README.md")
-NOT_RESULTS = {"tables.json"}          # the results tables' spec (scripts/results_tables.py), not a result
+NOT_RESULTS = {tables.SPECS_FILE}       # the results tables' spec (posematcher.eval.tables), not a result
 
 
 def _docs_text() -> str:

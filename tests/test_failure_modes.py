@@ -1,4 +1,5 @@
-"""scripts/failure_modes.py: failures split into rotation-right (depth / lateral) and rotation-wrong (roll or not)."""
+"""posematcher.eval.diagnostics.failure_modes: failures split into rotation-right (depth / lateral) and
+rotation-wrong (roll or not)."""
 from __future__ import annotations
 
 import csv
@@ -7,11 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.factories import load_script
-
-
-def _mod():
-    return load_script("failure_modes")
+from posematcher.eval.diagnostics import failure_modes
 
 
 def _rot(axis, deg):
@@ -52,7 +49,7 @@ def test_splits_the_failures(tmp_path):
              (_rot([1, 0, 0], 150.0), tg, 80.0),                       # out of plane, > 135 degrees
              (None, None, "inf")]                                       # no pose
     ev, bop = _write(tmp_path, cases)
-    r = _mod().analyse(ev, bop)
+    r = failure_modes.analyse(ev, bop)
     assert r["queries"] == 5 and r["failures"] == 4 and r["no_pose"] == 1
     assert r["rotation_right"]["n"] == 1 and abs(r["rotation_right"]["depth_error_rel_median"] - 0.04) < 1e-9
     assert r["rotation_right"]["across_mm_median"] < 1e-6

@@ -32,7 +32,7 @@ from .textures import evaluation_texture_paths, plain_texture, print_texture
 from .three_view import distance_for_span
 
 __all__ = ["LINEMOD_K", "render_training_set", "make_benchmark", "make_hope_benchmark", "default_K",
-           "DETECTIONS_NAME"]
+           "DETECTIONS_NAME", "reference_frames", "render_reference_views"]
 
 LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 # The benchmark's camera, as the task fixes it (Linemod's, rounded).
@@ -68,6 +68,39 @@ def place_object(diameter: float, K: np.ndarray, span_px: float, size: tuple[int
         u = rng.uniform(min(r, W / 2), max(W - r, W / 2))
         v = rng.uniform(min(r, H / 2), max(H - r, H / 2))
     return z * (np.linalg.inv(K) @ np.array([u, v, 1.0]))
+
+
+def reference_frames(renderer: Renderer, obj: ObjectModel, K: np.ndarray, n_views: int, span_px: float):
+    """The reference views of ``obj`` (the one recipe of the benchmarks' ``train`` split and of onboarding from a
+    mesh): ``n_views`` directions on a Fibonacci sphere, the object centred with its diameter spanning ``span_px``,
+    the default fixed light, a black background.  Yields ``(R [3, 3], t [3] mm, RenderOutput)``."""
+    W, H = renderer.width, renderer.height
+    for d in fibonacci_sphere(n_views):
+        R, _ = look_at(d, 1.0)
+        t = place_object(obj.diameter, K, span_px, (W, H), None, margin=0.5)
+        yield R, t, renderer.render(obj, K, R, t, Light(), background=(0, 0, 0))
+
+
+def render_reference_views(obj: ObjectModel, n_views: int = 100, *, size: tuple[int, int] = (320, 320),
+                           span_px: float = 240.0, K: np.ndarray | None = None, progress: bool = False) -> list[dict]:
+    """:func:`reference_frames` of ``obj`` rendered here: dicts ``{"rgb" uint8 [H, W, 3], "mask" bool [H, W],
+    "depth" float32 [H, W] mm, "K", "R", "t"}``.  ``size`` (W, H) fits the object (``span_px``) and the template
+    crop's margin; ``K``: default :func:`default_K` (the benchmark camera's focal, scaled)."""
+    if isinstance(n_views, bool) or not isinstance(n_views, int) or n_views < 1:
+        raise ValueError(f"views: expected an int >= 1, got {n_views!r}")
+    W, H = int(size[0]), int(size[1])
+    K = default_K(W, H) if K is None else check_K(K)
+    renderer = Renderer(W, H)
+    out = []
+    bar = _progress(n_views, "render views", progress)
+    try:
+        for R, t, r in reference_frames(renderer, obj, K, n_views, span_px):
+            out.append({"rgb": r.rgb, "mask": r.mask, "depth": r.depth, "K": K.copy(), "R": R, "t": t})
+            bar.update(1)
+    finally:
+        bar.close()
+        renderer.release()
+    return out
 
 
 def _write_info(root: Path, info: dict) -> None:
@@ -256,17 +289,13 @@ def make_benchmark(objects: Sequence[ObjectModel | ObjectRef], out: str | Path, 
     train = BopWriter(out, "train", rgb_ext=".png", depth_scale=0.1)
     test = BopWriter(out, "test", rgb_ext=".png", depth_scale=0.1)
     targets, dets, recorded = [], [], {}
-    dirs = fibonacci_sphere(n_refs)
     bar = _progress(len(objects) * (n_refs + n_queries), "make-benchmark", progress)
     try:
         for k, (item, oid) in enumerate(zip(objects, ids)):
             obj: ObjectModel = load_object(item) if isinstance(item, ObjectRef) else item
             recorded[str(oid)] = obj.name if names is None else str(names[k])
             train.write_models([obj], [oid])
-            for im_id, d in enumerate(dirs):          # references: plain background, fixed light, centred
-                R, _ = look_at(d, 1.0)
-                t = place_object(obj.diameter, K, ref_span, (W, H), None, margin=0.5)
-                r = renderer.render(obj, K, R, t, Light(), background=(0, 0, 0))
+            for im_id, (R, t, r) in enumerate(reference_frames(renderer, obj, K, n_refs, ref_span)):
                 train.add_frame(oid, im_id, r.rgb, r.depth, K, [(oid, R, t, r.mask)])
                 bar.update(1)
             train.end_scene()

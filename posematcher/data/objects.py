@@ -24,6 +24,7 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import warnings
 import xml.etree.ElementTree as ET
@@ -40,6 +41,7 @@ from .textures import package_dir, procedural_texture
 __all__ = [
     "ObjectModel", "ObjectRef", "MissingObjectSource", "SOURCES", "HOPE_OBJECTS", "HOPE_PACKAGES", "discover",
     "select", "hope_ref", "load_object", "load_mesh", "read_msh", "is_held_out", "split_objects", "mesh_diameter",
+    "UNITS", "detect_units", "load_user_mesh", "PLAIN_GREY",
 ]
 
 # pip packages that bring each source, and what they bring (the missing-package message quotes this).
@@ -352,6 +354,86 @@ def load_mesh(path: str | Path, *, name: str | None = None, unit_scale=1.0, sour
         texture = None
     return ObjectModel.from_trimesh(mesh, name, unit_scale=unit_scale, source=source, texture=texture,
                                     notes=notes)
+
+
+# mm per unit of each length unit a mesh file may use
+UNITS: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+PLAIN_GREY = (170, 170, 170)     # the colour of a mesh without any
+
+
+def detect_units(diameter: float) -> str:
+    """The unit a mesh file most likely uses, from its diameter in file units: tabletop objects are 2 cm to 2 m
+    across, so under 2 units is metres, under 40 centimetres, else millimetres (a 40+ cm object in cm, or one
+    under 4 cm in mm, is misread: pass the unit)."""
+    if not (np.isfinite(diameter) and diameter > 0):
+        raise ValueError(f"mesh: degenerate extent (diameter {diameter!r} units)")
+    return "m" if diameter < 2.0 else "cm" if diameter < 40.0 else "mm"
+
+
+def _ply_texture_file(path: Path) -> str | None:
+    """The ``comment TextureFile`` a PLY header names (BOP's textured models), or None."""
+    with open(path, "rb") as fh:
+        for _ in range(200):
+            line = fh.readline().decode("ascii", "replace").strip()
+            if line.startswith("comment TextureFile"):
+                return line.split(None, 2)[2].strip() if len(line.split(None, 2)) > 2 else None
+            if line == "end_header" or not line:
+                break
+    return None
+
+
+def load_user_mesh(path: str | Path, *, units: str = "auto", name: str | None = None) -> ObjectModel:
+    """A mesh as users have it, for onboarding (``posematcher build-template --mesh``): OBJ with its MTL and
+    texture, PLY with vertex colours or a ``TextureFile`` (BOP models), GLB / glTF, STL, MuJoCo ``.msh``.
+
+    Args:
+        units: ``"mm"``, ``"cm"``, ``"m"`` or ``"auto"`` (:func:`detect_units` on the file's extent; a
+            UserWarning says what was read, e.g. "15.2 units across: read as cm").
+        name: the object's name (default: the file's stem).
+
+    A texture the file names that is missing is a ValueError naming both files; a mesh without faces or with
+    non-finite vertices is a ValueError.  A mesh with no colour at all is rendered plain grey
+    (:data:`PLAIN_GREY`; one uniform vertex colour is kept as that colour) with a UserWarning: a texture-poor
+    object, matched by its shape and shading only."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh: no such file {str(path)!r}")
+    if units not in ("auto", *UNITS):
+        raise ValueError(f"units: expected one of ('auto', 'mm', 'cm', 'm'), got {units!r}")
+    if path.suffix.lower() == ".ply":
+        tex = _ply_texture_file(path)
+        if tex is not None and not (path.parent / tex).is_file():
+            raise ValueError(f"mesh: {path} names the texture file {tex!r} (comment TextureFile), which does not "
+                             f"exist in {path.parent}")
+    obj = load_mesh(path, name=name, unit_scale=1.0, source="custom", strict_texture=True)
+    d = obj.diameter
+    if units == "auto":
+        units = detect_units(d)
+        warnings.warn(f"units: {path.name} is {d:.4g} units across: read as {units} ({d * UNITS[units]:.0f} mm); "
+                      f"pass units= (--units) if that is wrong", UserWarning, stacklevel=2)
+    s = UNITS[units]
+    notes = list(obj.notes) + [f"units: {units}"]
+    obj = dataclasses.replace(obj, vertices=(obj.vertices * s).astype(np.float32), diameter=float(d * s),
+                              triplanar_scale=obj.triplanar_scale * s, notes=tuple(notes))
+    if obj.texture_mode == "triplanar":                  # the file has no colour: not the procedural texture
+        colour = PLAIN_GREY
+        if path.suffix.lower() != ".msh":
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                m = trimesh.load(str(path), force="mesh", process=False)
+            vc = getattr(m.visual, "vertex_colors", None) if getattr(m.visual, "kind", None) == "vertex" else None
+            if vc is not None and len(vc):
+                colour = tuple(int(c) for c in np.asarray(vc)[:, :3].mean(0).round())
+        if colour == PLAIN_GREY:
+            warnings.warn(f"mesh: {path.name} has no texture or vertex colours: rendered plain grey, a texture-poor "
+                          f"object (matched by shape and shading only; expect lower accuracy)", UserWarning,
+                          stacklevel=2)
+        obj = dataclasses.replace(obj, texture_mode="vertex", texture=None,
+                                  vertex_colors=np.tile(np.asarray(colour, np.uint8), (len(obj.vertices), 1)),
+                                  notes=obj.notes + (f"plain colour {colour}",))
+    return obj
 
 
 def load_object(ref: ObjectRef) -> ObjectModel:

@@ -40,9 +40,11 @@ import numpy as np
 
 from ..model.config import network_overrides as _network_overrides
 
-__all__ = ["EvalConfig", "evaluate", "METHODS", "parse_objects", "network_overrides"]
+__all__ = ["EvalConfig", "evaluate", "METHODS", "ONBOARDINGS", "parse_objects", "network_overrides", "template_for",
+           "cached_template", "detection_source", "query_box"]
 
 METHODS = ("posematcher", "sift")
+ONBOARDINGS = ("refs", "mesh")
 # EstimatorConfig fields the SIFT baseline's settings (SiftConfig) share
 SIFT_SHARED = ("crop_size", "crop_pad", "reproj_px", "ransac_iters", "ransac_confidence", "seed")
 
@@ -57,6 +59,9 @@ class EvalConfig:
         objects: object ids or names (None: all); max_queries: per object, the first ones (None: all).
         detections: a detections JSON, ``"gt"``, or None (the dataset's detections, else the ground-truth boxes).
         weights, use_kernels: the network (:mod:`posematcher.pose.weights`) and the C++ kernel path.
+        onboarding: where the templates come from: ``"refs"`` (the reference split ``ref_split``, BOP's
+            image-based setting) or ``"mesh"`` (``onboarding_views`` views rendered from the dataset's
+            ``models/obj_XXXXXX.ply``, BOP's model-based setting: :meth:`ReferenceViews.from_mesh`).
         estimator: :class:`~posematcher.pose.config.EstimatorConfig` fields to change, e.g. ``{"rotations": (0,),
             "retrieval_views": 5}``; the others are the weights' settings (:meth:`EstimatorConfig.for_model`).
             The SIFT baseline takes those of its own settings it shares (``crop_size``, ``crop_pad``,
@@ -77,6 +82,8 @@ class EvalConfig:
     detections: str | None = None
     weights: str | None = None
     use_kernels: bool = True
+    onboarding: str = "refs"
+    onboarding_views: int = 100
     estimator: Mapping[str, Any] = field(default_factory=dict)
     template: Mapping[str, Any] = field(default_factory=dict)
     prune: float | None = None
@@ -92,6 +99,8 @@ class EvalConfig:
         from ..pose.config import EstimatorConfig, TemplateConfig, check_overrides
 
         check_choice(self.method, "method", METHODS)
+        check_choice(self.onboarding, "onboarding", ONBOARDINGS)
+        check_int(self.onboarding_views, "onboarding_views", min=1)
         object.__setattr__(self, "estimator", check_overrides(EstimatorConfig, self.estimator, "estimator"))
         object.__setattr__(self, "template", check_overrides(TemplateConfig, self.template, "template"))
         if self.prune is not None:
@@ -185,9 +194,14 @@ def _queries(ds, obj_ids: set[int] | None) -> list[tuple[int, int, int, int]]:
     return out
 
 
-def _detection_source(root: Path, cfg: EvalConfig) -> tuple[str, dict | None]:
+def detection_source(root: str | Path, cfg: EvalConfig) -> tuple[str, dict | None]:
+    """The boxes ``evaluate`` crops the queries of the BOP dataset ``root`` with: ``(name, detections)``, the
+    detections (:func:`posematcher.data.bop.load_detections`) of ``cfg.detections`` (a file), else of the file
+    ``dataset_info.json`` names, else ``("gt", None)``: the ground-truth visible boxes (also ``cfg.detections ==
+    "gt"``).  :func:`query_box` picks a query's box from them."""
     from ..data.bop import load_detections
 
+    root = Path(root)
     if cfg.detections == "gt":
         return "gt", None
     if cfg.detections is not None:
@@ -213,7 +227,12 @@ def _iou(a, b) -> float:
     return inter / u if u > 0 else 0.0
 
 
-def _box(ds, dets, sid, im, oid, k) -> list[float] | None:
+def query_box(ds, dets, sid, im, oid, k) -> list[float] | None:
+    """The box ``[x, y, w, h]`` ``evaluate`` crops the query (scene ``sid``, image ``im``, object ``oid``, its
+    ground-truth instance ``k``) of the BOP split ``ds`` with: without detections (``dets`` None, as
+    :func:`detection_source` gives them) its ground-truth visible box (None without one); with detections, the
+    object's detection in the image that overlaps that box most (its first one when it has one only or the query
+    has no ground-truth box), None when the object has no detection in the image."""
     info = ds.scene_gt_info(sid).get(im, []) if (ds.split_dir / f"{sid:06d}" / "scene_gt_info.json").is_file() \
         else []
     gt_box = [float(x) for x in info[k]["bbox_visib"]] if k < len(info) else None
@@ -278,6 +297,21 @@ def template_for(views, path: str | Path | None, tcfg, model, wid: str | None, *
     return tpl
 
 
+def cached_template(templates: str | Path | None, ref, obj_id: int, model, weights_id: str | None):
+    """Object ``obj_id``'s template as ``evaluate`` (default :class:`EvalConfig`) would use it:
+    ``templates/obj_<id>.safetensors`` (an evaluate output's ``templates/``) when evaluate would reuse it for
+    ``model``'s weights and recorded template settings, else a template built the same way from the reference split
+    ``ref`` (a :class:`posematcher.data.bop.BopDataset`) and not written (:func:`template_for`).  ``templates``
+    None: always built.  For the diagnostics (:mod:`posematcher.eval.diagnostics`) and scripts that rerun the
+    estimator on an evaluate run's objects."""
+    from ..pose import ReferenceViews
+
+    cfg = EvalConfig()
+    path = Path(templates) / f"obj_{int(obj_id):06d}.safetensors" if templates else None
+    return template_for(ReferenceViews.from_bop(ref, obj_id, cfg.ref_split), path, cfg.template_config(model), model,
+                        weights_id, save=False)
+
+
 def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None, progress: bool = True,
              log: Callable[[str], None] | None = None, on_query: Callable[[dict], None] | None = None) -> dict:
     """Runs the evaluation (module docstring) and returns the ``summary.json`` dict.  ``on_query(record)`` is
@@ -317,7 +351,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
         raise ValueError(f"{ds.split_dir}: no query to evaluate")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    det_name, dets = _detection_source(root, cfg)
+    det_name, dets = detection_source(root, cfg)
     log(f"evaluate {cfg.method} on {root} ({cfg.split}): {sum(map(len, by_obj.values()))} queries of "
         f"{len(by_obj)} objects; boxes: {det_name}")
     names = {}
@@ -339,6 +373,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     tdir = Path(cfg.templates_dir) if cfg.templates_dir else out / "templates"
     records: list[dict] = []
     est_config = None
+    onboarding: dict[int, dict] = {}       # seconds per object: rendering the views (mesh), and with the template
     per_obj: dict[int, dict] = {}
     diameters = {}
     total_time, t_build = 0.0, 0.0
@@ -355,7 +390,12 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
             proj_pts = model_points_for_metrics(mdl.vertices, 5000)
             symmetric = oid in sym_ids
             t0 = time.perf_counter()
-            views = ReferenceViews.from_bop(ref_ds, oid, cfg.ref_split)
+            if cfg.onboarding == "mesh":
+                views = ReferenceViews.from_mesh(ds.models_dir / f"obj_{oid:06d}.ply", cfg.onboarding_views,
+                                                 units="mm", obj_id=oid, symmetric=symmetric,
+                                                 name=names.get(str(oid)) or None)
+            else:
+                views = ReferenceViews.from_bop(ref_ds, oid, cfg.ref_split)
             if cfg.method == "sift":
                 kw = {k: v for k, v in cfg.estimator.items() if k in SIFT_SHARED}
                 if tcfg.view_percent < 100:
@@ -370,6 +410,8 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 est_config = est.config
                 n_pts = tpl.num_points
             t_build += time.perf_counter() - t0
+            onboarding[oid] = {"render": round(getattr(views, "render_seconds", 0.0), 2),
+                               "total": round(time.perf_counter() - t0, 2)}
             log(f"object {oid} {names.get(str(oid), '')}: {len(views)} reference views, {n_pts} points "
                 f"({time.perf_counter() - t0:.1f} s)")
             errs: dict[str, list] = {"add": [], "proj": [], "rot": [], "trans": []}
@@ -378,7 +420,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 rgb = ds.read_rgb(sid, im)
                 K, _ = ds.camera(sid, im)
                 _, R_gt, t_gt = ds.gts(sid, im)[k]
-                box = _box(ds, dets, sid, im, oid, k)
+                box = query_box(ds, dets, sid, im, oid, k)
                 if box is None:
                     from ..pose import PoseResult
 
@@ -428,7 +470,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
            "template": None if cfg.method == "sift" else dataclasses.asdict(tcfg),
            "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
-           "setup_seconds": round(t_build, 2), "n_failures": sum(r["R"] is None for r in records),
+           "setup_seconds": round(t_build, 2), "onboarding": cfg.onboarding, "onboarding_seconds": onboarding, "n_failures": sum(r["R"] is None for r in records),
            "failure_reasons": _top_reasons(records),
            # the machine the seconds were measured on
            "cpu": cpu_model_name(), "threads": torch.get_num_threads(), "kernels_isa": CORE_ISA}

@@ -169,6 +169,45 @@ class ReferenceViews:
                    int(obj_id) in ds.symmetric_obj_ids, f"{ds.name}/obj_{int(obj_id):06d}",
                    {"dataset": str(ds.root.resolve()), "split": ds.split, "annotations": ds.annotations_id()})
 
+    @classmethod
+    def from_mesh(cls, path, views: int = 100, *, units: str = "auto", obj_id: int = 0, name: str | None = None,
+                   symmetric: bool = False, size: tuple[int, int] = (320, 320), span_px: float = 240.0,
+                   progress: bool = False) -> "ReferenceViews":
+        """Onboarding from a CAD mesh (BOP's model-based setting): ``views`` reference views rendered from the mesh
+        file ``path`` (:func:`~posematcher.data.objects.load_user_mesh`: OBJ + MTL + texture, PLY with vertex
+        colours or a texture, GLB, ...; ``units`` ``"auto"`` / ``"mm"`` / ``"cm"`` / ``"m"``) by the project's
+        renderer, as the benchmarks' reference split is: directions on a Fibonacci sphere, the object centred
+        spanning ``span_px`` of a ``size`` image, the default light, a black background
+        (:func:`~posematcher.data.generate.render_reference_views`).  The views are rendered here, once; the render
+        time is ``views.render_seconds``.  ``source`` records the mesh's path and sha256 and the rendering."""
+        import time
+
+        from ..data.generate import render_reference_views
+        from ..data.objects import load_user_mesh
+
+        p = Path(path)
+        t0 = time.perf_counter()
+        obj = load_user_mesh(p, units=units, name=name)
+        frames = render_reference_views(obj, views, size=size, span_px=span_px, progress=progress)
+        vs = [View(f["rgb"], f["mask"], f["depth"], f["K"], f["R"], f["t"], i) for i, f in enumerate(frames)]
+        unit = next((n.split(": ")[1] for n in obj.notes if n.startswith("units: ")), units)
+        source = {"mesh": str(p.resolve()), "mesh_sha256": _file_sha256(p)[:16], "views": int(views),
+                  "size": [int(size[0]), int(size[1])], "span_px": float(span_px), "units": unit}
+        out = cls.from_list(vs, obj_id=int(obj_id), diameter=obj.diameter, symmetric=symmetric,
+                            name=name or obj.name, source=source)
+        out.render_seconds = time.perf_counter() - t0
+        return out
+
+
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
 
 def select_views_fps(R: np.ndarray, percent: float, start: int = 0) -> np.ndarray:
     """Indices (ascending) of ``round(V * percent / 100)`` (at least 1) of the ``V`` rotations ``R [V, 3, 3]``

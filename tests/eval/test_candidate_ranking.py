@@ -1,5 +1,5 @@
-"""scripts/candidate_ranking.py: the estimator's choice among its candidates against a support vote and an
-oracle, from ``evaluate``'s per-query records (``PoseResult.candidates``)."""
+"""posematcher.eval.diagnostics.candidate_ranking: the estimator's choice among its candidates against a support
+vote and an oracle, from ``evaluate``'s per-query records (``PoseResult.candidates``)."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.factories import load_script
+from posematcher.eval.diagnostics import candidate_ranking as mod
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -21,7 +21,6 @@ def _cand(deg: float, inl: int, z: float = 500.0) -> dict:
 
 class TestSupport:
     def test_two_agreeing_candidates_outvote_a_stronger_one(self):
-        mod = load_script("candidate_ranking")
         cands = [_cand(180.0, 40), _cand(3.0, 30), _cand(0.0, 25)]     # 30 + 25 agree (3 degrees, same t)
         assert mod.support_choice(cands, 20.0, 0.1) == 1               # the group's best member
         assert mod.support_choice(cands, 2.0, 0.1) == 0                # they no longer agree: most inliers
@@ -32,7 +31,6 @@ class TestSupport:
             mod.support_choice([], 20.0, 0.1)
 
     def test_rank_query(self):
-        mod = load_script("candidate_ranking")
         cands = [_cand(180.0, 40), _cand(3.0, 30), _cand(0.0, 25)]
         r = r1 = mod.rank_query(False, cands, [False, True, True], 20.0, 0.1)
         assert r == {"default": False, "top1": False, "support": True, "oracle": True}
@@ -50,9 +48,8 @@ class TestSupport:
 
 
 def test_end_to_end(tiny_bop, tiny_weights, tmp_path, capsys):
-    """The script runs evaluate, scores every candidate (the ground truth's own pose is correct, a 180-degree
+    """main runs evaluate, scores every candidate (the ground truth's own pose is correct, a 180-degree
     turn is not) and writes its two files; the default ranking reproduces evaluate's successes."""
-    mod = load_script("candidate_ranking")
     out = tmp_path / "run"
     assert mod.main([str(tiny_bop), str(out), "--weights", str(tiny_weights), "--max-queries", "1"]) == 0
     per_query = json.loads((out / "candidates.json").read_text())

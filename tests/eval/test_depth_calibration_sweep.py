@@ -1,5 +1,5 @@
-"""scripts/depth_calibration_sweep.py: evaluate runs' poses re-scored with their translations scaled (the choice of
-``EstimatorConfig.depth_calibration``)."""
+"""posematcher.eval.diagnostics.depth_calibration_sweep: evaluate runs' poses re-scored with their translations
+scaled (the choice of ``EstimatorConfig.depth_calibration``)."""
 from __future__ import annotations
 
 import csv
@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.factories import load_script
+from posematcher.eval.diagnostics import depth_calibration_sweep as mod
 
 
 def _eval_dir(tmp_path, bop, factors, depth_calibration=1.0):
@@ -35,7 +35,6 @@ def _eval_dir(tmp_path, bop, factors, depth_calibration=1.0):
 
 
 def test_scaled_translations_are_rescored(tiny_bop, tmp_path):
-    mod = load_script("depth_calibration_sweep")
     from posematcher.eval.metrics import metrics_dataset
 
     d = metrics_dataset(tiny_bop, "test").diameter(1)
@@ -57,7 +56,6 @@ def test_scaled_translations_are_rescored(tiny_bop, tmp_path):
 def test_refuses_a_corrected_run(tiny_bop, tmp_path, capsys):
     """A posematcher run already calibrated is refused (ValueError; the CLI: one line, exit 2); a SIFT run, which
     the calibration does not touch, is not."""
-    mod = load_script("depth_calibration_sweep")
     ev, _ = _eval_dir(tmp_path, tiny_bop, [1.0], depth_calibration=0.99)
     with pytest.raises(ValueError, match="depth_calibration 0.99"):
         mod.sweep(ev, tiny_bop, [1.0])

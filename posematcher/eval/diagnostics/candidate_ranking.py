@@ -1,9 +1,9 @@
-#!/usr/bin/env python
-"""How the estimator's choice among its (query rotation, template roll) candidates compares with other rankings
-and with an oracle: whether a failure is a ranking error (a correct candidate lost) or has no correct candidate.
+"""Candidate ranking: how the estimator's choice among its (query rotation, template roll) candidates compares with
+other rankings and with an oracle, i.e. whether a failure is a ranking error (a correct candidate lost) or has no
+correct candidate.
 
-    python scripts/candidate_ranking.py BOP_DIR OUT [--weights FILE] [--max-queries N] [--agree-deg 20] \
-        [--agree-trans 0.1]
+    python -m posematcher.eval.diagnostics.candidate_ranking BOP_DIR OUT [--weights FILE] [--max-queries N] \
+        [--agree-deg 20] [--agree-trans 0.1]
 
 Runs ``posematcher evaluate --bop BOP_DIR --out OUT`` with its defaults (the weights' settings) and keeps every
 query's candidates (``PoseResult.candidates``: the PnP poses before the merge and the depth calibration), then
@@ -27,13 +27,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
+PROG = "python -m posematcher.eval.diagnostics.candidate_ranking"
 RANKINGS = ("default", "top1", "support", "oracle")
 
 
@@ -42,7 +40,7 @@ def support_choice(cands: list[dict], deg: float, trans: float) -> int:
     with a pose); the first among equals."""
     if not cands:
         raise ValueError("cands: expected at least one candidate with a pose")
-    from posematcher.pose.estimator import poses_agree
+    from ...pose.estimator import poses_agree
 
     inl = [int(c["n_inliers"]) for c in cands]
     sup = [sum(inl[j] for j in range(len(cands))
@@ -78,7 +76,7 @@ def analyse(records: list[dict], bop: Path, calibration: float, deg: float, tran
             split: str = "test") -> list[dict]:
     """Per query (``evaluate`` records with ``candidates``): obj_id, candidates' inliers, rotations and
     correctness, and each ranking's correctness."""
-    from posematcher.eval.metrics import is_success, metrics_dataset, metrics_index
+    from ..metrics import is_success, metrics_dataset, metrics_index
 
     mds = metrics_dataset(bop, split)
     index: dict = {}
@@ -105,9 +103,9 @@ def analyse(records: list[dict], bop: Path, calibration: float, deg: float, tran
 
 
 def main(argv=None) -> int:
-    from posematcher.eval.evaluate import EvalConfig, evaluate
+    from ..evaluate import EvalConfig, evaluate
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bop")
     ap.add_argument("out")
     ap.add_argument("--weights", default=None, help="a weights file (default: the shipped network)")
@@ -129,7 +127,7 @@ def main(argv=None) -> int:
         ap.error("expected a posematcher run")
     cal = float(run["config"].get("depth_calibration") or 1.0)
     per_query = analyse(records, Path(a.bop), cal, a.agree_deg, a.agree_trans, run["config"].get("split", "test"))
-    from posematcher.ops.cpu import cpu_model_name
+    from ...ops.cpu import cpu_model_name
 
     res = {"bop": str(a.bop), "weights_id": run.get("weights_id"), "cpu": cpu_model_name(),
            "depth_calibration": cal, "agree_deg": a.agree_deg, "agree_trans": a.agree_trans,

@@ -1,8 +1,8 @@
-#!/usr/bin/env python
-"""ADD(-S)@0.1d of evaluate runs' poses with their translations scaled by each of a grid of factors: how the depth
-calibration recorded with the weights (``EstimatorConfig.depth_calibration``) is chosen.
+"""Depth calibration sweep: ADD(-S)@0.1d of evaluate runs' poses with their translations scaled by each of a grid
+of factors, i.e. how the depth calibration recorded with the weights (``EstimatorConfig.depth_calibration``) is
+chosen.
 
-    python scripts/depth_calibration_sweep.py EVAL_DIR BOP_DIR [EVAL_DIR BOP_DIR ...] \
+    python -m posematcher.eval.diagnostics.depth_calibration_sweep EVAL_DIR BOP_DIR [EVAL_DIR BOP_DIR ...] \
         [--scales 0.98:1.005:0.0025] [--json OUT]
 
 Each EVAL_DIR is a ``posematcher evaluate`` output run with ``depth_calibration`` 1 (its ``queries.csv``, BOP
@@ -13,19 +13,18 @@ ranking of the candidates does not depend on it).  ADD(-S) is computed as ``eval
 image (one per image in the one-shot benchmarks).
 Prints, per run and pooled over the runs, the successes at each factor and the queries won and lost against 1;
 ``best`` is the factor with the most pooled successes (the smallest change from 1 among ties).  The successes'
-signed depth error, the bias this calibrates, is in ``scripts/failure_modes.py``'s output.
+signed depth error, the bias this calibrates, is in :mod:`posematcher.eval.diagnostics.failure_modes`' output.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+PROG = "python -m posematcher.eval.diagnostics.depth_calibration_sweep"
 
 
 def _grid(text: str) -> list[float]:
@@ -42,8 +41,8 @@ def _grid(text: str) -> list[float]:
 def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -> dict:
     """``{"eval", "bop", "queries", "success": {str(s): n}, "won": {...}, "lost": {...}}`` over ``scales`` and 1
     (won and lost: against 1).  ValueError when the run's poses were already calibrated."""
-    from posematcher.eval.metrics import is_success, metrics_dataset, metrics_index
-    from posematcher.eval.report import read_bop_results
+    from ..metrics import is_success, metrics_dataset, metrics_index
+    from ..report import read_bop_results
 
     run = json.loads((eval_dir / "run.json").read_text())
     cal = run["config"].get("depth_calibration")
@@ -83,7 +82,7 @@ def sweep(eval_dir: Path, bop: Path, scales: list[float], split: str = "test") -
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("pairs", nargs="+", metavar="EVAL_DIR BOP_DIR")
     ap.add_argument("--scales", type=_grid, default=_grid("0.98:1.005:0.0025"), metavar="LO:HI:STEP")
     ap.add_argument("--json", default=None, metavar="OUT")

@@ -1,29 +1,32 @@
-#!/usr/bin/env python
-"""Why the failures of an evaluate run fail: the rotation right and the translation off (along the viewing ray or
-across it), or the rotation wrong (about the viewing axis = a roll, or out of the image plane).
+"""Failure modes: why the failures of an evaluate run fail, i.e. the rotation right and the translation off (along
+the viewing ray or across it), or the rotation wrong (about the viewing axis = a roll, or out of the image plane).
 
-    python scripts/failure_modes.py EVAL_DIR BOP_DIR [--json OUT]
+    python -m posematcher.eval.diagnostics.failure_modes EVAL_DIR BOP_DIR [--split test] [--rot-deg 10] [--json OUT]
 
-EVAL_DIR is a ``posematcher evaluate`` output (its ``queries.csv`` and BOP results CSV ``*-test.csv``), BOP_DIR the
+EVAL_DIR is a ``posematcher evaluate`` output (its ``queries.csv`` and BOP results CSV ``*-<split>.csv``), BOP_DIR the
 dataset it ran on (ground truth, ``models_info.json`` diameters).  A failure is ADD(-S) >= 0.1 d, as in the
 evaluation; "rotation right" is a rotation error below ``--rot-deg`` (10).  The first ground-truth instance of the
-object in an image is the one compared (the one-shot benchmarks have one per image).
+object in an image is the one compared (the one-shot benchmarks have one per image).  Also the successes' relative
+depth error (median of its size, signed mean: the bias the depth calibration corrects).  Prints the counts as JSON
+(written to ``--json OUT`` too).
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
+PROG = "python -m posematcher.eval.diagnostics.failure_modes"
 
-def _est(eval_dir: Path) -> dict:
-    files = sorted(eval_dir.glob("*-test.csv"))
+
+def _est(eval_dir: Path, split: str = "test") -> dict:
+    files = sorted(eval_dir.glob(f"*-{split}.csv"))
     if len(files) != 1:
-        raise SystemExit(f"{eval_dir}: expected one BOP results CSV (*-test.csv), found {[f.name for f in files]}")
+        raise ValueError(f"eval_dir: expected one BOP results CSV (*-{split}.csv) in {eval_dir}, found "
+                         f"{[f.name for f in files]}")
     out = {}
     for r in csv.DictReader(files[0].open()):
         out[(int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]))] = (
@@ -32,9 +35,12 @@ def _est(eval_dir: Path) -> dict:
 
 
 def analyse(eval_dir: Path, bop: Path, split: str = "test", rot_deg: float = 10.0) -> dict:
-    from posematcher.eval.metrics import is_success
+    """The failure modes of the evaluate output ``eval_dir`` on the BOP dataset ``bop`` (module docstring):
+    ``{"queries", "failures", "no_pose", "rotation_right": {...}, "rotation_wrong": {...}, ...}``.  ValueError
+    when ``eval_dir`` has not exactly one BOP results CSV of ``split``."""
+    from ..metrics import is_success
 
-    est = _est(eval_dir)
+    est = _est(eval_dir, split)
     info = json.loads((bop / "models" / "models_info.json").read_text())
     gts: dict = {}
     rows = list(csv.DictReader((eval_dir / "queries.csv").open()))
@@ -83,14 +89,17 @@ def analyse(eval_dir: Path, bop: Path, split: str = "test", rot_deg: float = 10.
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("eval_dir")
     ap.add_argument("bop")
     ap.add_argument("--split", default="test")
     ap.add_argument("--rot-deg", type=float, default=10.0)
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=None, metavar="OUT")
     a = ap.parse_args(argv)
-    res = analyse(Path(a.eval_dir), Path(a.bop), a.split, a.rot_deg)
+    try:
+        res = analyse(Path(a.eval_dir), Path(a.bop), a.split, a.rot_deg)
+    except ValueError as exc:
+        ap.error(str(exc))
     text = json.dumps(res, indent=1)
     print(text)
     if a.json:
@@ -99,4 +108,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

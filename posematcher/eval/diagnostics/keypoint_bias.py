@@ -1,9 +1,9 @@
-#!/usr/bin/env python
-"""Where the estimator's inlier keypoints sit against the ground-truth projections of their matched 3D points, and
-what that does to the depth: a diagnostic of the coarse keypoints (cell centres) near the object's silhouette.
+"""Keypoint bias: where the estimator's inlier keypoints sit against the ground-truth projections of their matched
+3D points, and what that does to the depth; a diagnostic of the coarse keypoints (cell centres) near the object's
+silhouette.
 
-    python scripts/keypoint_bias.py --bop data/val_bench40 --templates EVAL_DIR/templates --out bias.json \
-        [--weights W] [--max-queries 10] [--threads 1]
+    python -m posematcher.eval.diagnostics.keypoint_bias --bop data/val_bench40 --templates EVAL_DIR/templates \
+        --out bias.json [--weights W] [--max-queries 10] [--threads 1]
 
 For each query (the dataset's detection boxes, as ``posematcher evaluate``), the estimator's pose and its PnP
 inliers: each inlier's keypoint ``k`` (image pixels) against ``p``, its 3D point projected with the ground-truth
@@ -15,20 +15,18 @@ mask.  ``depth_rescaled``: the success rate if every pose's translation were sca
 successes' median signed relative depth error: an upper bound on what removing this bias could give (measured on
 the same queries, so optimistic).  Templates are read from ``--templates`` (an evaluate output's ``templates/``)
 when their weights and rolls match, else built.  The estimator runs with ``depth_calibration`` 1 whatever the
-weights record (the bias is measured on the uncorrected poses); ``scripts/depth_calibration_sweep.py`` chooses
-the calibration itself.
+weights record (the bias is measured on the uncorrected poses);
+:mod:`posematcher.eval.diagnostics.depth_calibration_sweep` chooses the calibration itself.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
+PROG = "python -m posematcher.eval.diagnostics.keypoint_bias"
 BOUNDARY_BINS = (0.0, 1.0, 2.0, 4.0, 8.0, 16.0, float("inf"))
 
 
@@ -58,16 +56,15 @@ def main(argv=None) -> int:
     import cv2
     import torch
 
-    from posematcher.data.bop import BopDataset
-    from posematcher.data.geometry import project
-    from posematcher.eval.evaluate import EvalConfig, _box, _detection_source
-    from posematcher.eval.metrics import metrics_dataset, metrics_index
-    from posematcher.ops.cpu import cpu_model_name
-    from posematcher.pose import PoseEstimator
-    from scripts._templates import cached_template
-    from posematcher.pose.weights import load_model
+    from ...data.bop import BopDataset
+    from ...data.geometry import project
+    from ...ops.cpu import cpu_model_name
+    from ...pose import PoseEstimator
+    from ...pose.weights import load_model
+    from ..evaluate import EvalConfig, cached_template, detection_source, query_box
+    from ..metrics import metrics_dataset, metrics_index
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bop", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--weights", default=None)
@@ -79,7 +76,7 @@ def main(argv=None) -> int:
     bop = Path(a.bop)
     model, wid = load_model(a.weights)
     test, ref, mds = BopDataset(bop, split="test"), BopDataset(bop, split="train"), metrics_dataset(bop, "test")
-    _, dets = _detection_source(bop, EvalConfig())
+    _, dets = detection_source(bop, EvalConfig())
     sym = set(mds.symmetric_obj_ids)
     queries = []
     for oid in ref.obj_ids:
@@ -89,7 +86,7 @@ def main(argv=None) -> int:
         index = metrics_index(mds.load_model(oid).vertices)
         for inst in [i for i in test.instances() if i.obj_id == oid][: a.max_queries]:
             rgb = test.read_rgb(inst.scene_id, inst.im_id)
-            res = est.estimate(rgb, inst.K, bbox=_box(test, dets, inst.scene_id, inst.im_id, oid, inst.gt_idx))
+            res = est.estimate(rgb, inst.K, bbox=query_box(test, dets, inst.scene_id, inst.im_id, oid, inst.gt_idx))
             if res.R is None:
                 queries.append({"query": [inst.scene_id, inst.im_id, oid], "pose": False})
                 continue

@@ -1,0 +1,156 @@
+"""Onboarding from a CAD mesh: meshes as users have them (OBJ + MTL + texture, PLY with vertex colours), their
+units, bad meshes as one-line errors, the rendered reference views, `build-template --mesh` and
+`evaluate --onboarding mesh`."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from posematcher import cli
+from posematcher.data.objects import PLAIN_GREY, detect_units, load_user_mesh
+from posematcher.data.procedural import textured_box
+from posematcher.pose import ReferenceViews
+
+
+def write_obj(path, obj, scale=1.0, texture=True):
+    """``obj`` (an ObjectModel with a UV texture) as an OBJ + MTL + PNG in the file units ``1 / scale`` mm."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [f"mtllib {path.stem}.mtl"] if texture else []
+    lines += [f"v {x * scale:.6f} {y * scale:.6f} {z * scale:.6f}" for x, y, z in obj.vertices]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in obj.uv]
+    lines += ["usemtl skin"] if texture else []
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in obj.faces]
+    path.write_text("\n".join(lines) + "\n")
+    if texture:
+        path.with_suffix(".mtl").write_text(f"newmtl skin\nmap_Kd {path.stem}.png\n")
+        cv2.imwrite(str(path.with_suffix(".png")), np.ascontiguousarray(obj.texture[..., ::-1]))
+    return path
+
+
+def write_colored_ply(path, obj, colors):
+    """``obj``'s geometry as an ASCII PLY with per-vertex colours ``colors [V, 3]``."""
+    V, F = len(obj.vertices), len(obj.faces)
+    head = ["ply", "format ascii 1.0", f"element vertex {V}", "property float x", "property float y",
+            "property float z", "property uchar red", "property uchar green", "property uchar blue",
+            f"element face {F}", "property list uchar int vertex_indices", "end_header"]
+    body = [f"{x} {y} {z} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(obj.vertices, colors)]
+    body += [f"3 {a} {b} {c}" for a, b, c in obj.faces]
+    path.write_text("\n".join(head + body) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def box():
+    return textured_box()
+
+
+class TestMeshes:
+    def test_obj_with_mtl_and_texture(self, box, tmp_path):
+        obj = load_user_mesh(write_obj(tmp_path / "box.obj", box), units="mm")
+        assert obj.texture_mode == "uv" and obj.texture.shape == box.texture.shape
+        assert obj.diameter == pytest.approx(box.diameter, rel=1e-4)
+
+    @pytest.mark.parametrize("scale,unit", [(1.0, "mm"), (0.1, "cm"), (0.001, "m")])
+    def test_units_detected_with_a_note_and_overridden(self, box, tmp_path, scale, unit):
+        p = write_obj(tmp_path / f"box_{unit}.obj", box, scale)
+        with pytest.warns(UserWarning, match=f"read as {unit} \\(153 mm\\)"):
+            obj = load_user_mesh(p)
+        assert obj.diameter == pytest.approx(box.diameter, rel=1e-4)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")                   # an explicit unit: no note
+            forced = load_user_mesh(p, units="mm")
+        assert forced.diameter == pytest.approx(box.diameter * scale, rel=1e-4)
+        assert [detect_units(d) for d in (0.15, 15.0, 150.0)] == ["m", "cm", "mm"]
+
+    def test_ply_with_vertex_colours(self, box, tmp_path):
+        cols = np.random.default_rng(0).integers(0, 256, (len(box.vertices), 3))
+        obj = load_user_mesh(write_colored_ply(tmp_path / "box.ply", box, cols), units="mm")
+        assert obj.texture_mode == "vertex" and np.array_equal(obj.vertex_colors, cols.astype(np.uint8))
+
+    def test_a_mesh_without_colour_is_plain_with_a_warning(self, box, tmp_path):
+        p = write_obj(tmp_path / "bare.obj", box, texture=False)
+        with pytest.warns(UserWarning, match="no texture or vertex colours: rendered plain grey"):
+            obj = load_user_mesh(p, units="mm")
+        assert obj.texture_mode == "vertex" and (obj.vertex_colors == PLAIN_GREY).all()
+        one = load_user_mesh(write_colored_ply(tmp_path / "red.ply", box, [(200, 20, 20)] * len(box.vertices)),
+                             units="mm")                     # one uniform colour is kept, without a warning
+        assert (one.vertex_colors == (200, 20, 20)).all()
+
+    def test_bad_meshes_name_the_file_and_the_problem(self, box, tmp_path):
+        p = write_obj(tmp_path / "missing_tex.obj", box)
+        p.with_suffix(".png").unlink()
+        with pytest.raises(ValueError, match="missing_tex.mtl names 'missing_tex.png', which does not exist"):
+            load_user_mesh(p, units="mm")
+        pts = tmp_path / "points.ply"
+        pts.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                       "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+        with pytest.raises(ValueError, match="no faces"):
+            load_user_mesh(pts, units="mm")
+        nan = write_colored_ply(tmp_path / "nan.ply", box, [(9, 9, 9)] * len(box.vertices))
+        nan.write_text(nan.read_text().replace(f"{box.vertices[0][0]} ", "nan ", 1))
+        with pytest.raises(ValueError, match="non-finite"):
+            load_user_mesh(nan, units="mm")
+        tex = tmp_path / "tex.ply"
+        tex.write_text(write_colored_ply(tmp_path / "t.ply", box, [(9, 9, 9)] * len(box.vertices)).read_text()
+                       .replace("format ascii 1.0", "format ascii 1.0\ncomment TextureFile gone.png"))
+        with pytest.raises(ValueError, match="'gone.png' \\(comment TextureFile\\), which does not exist"):
+            load_user_mesh(tex, units="mm")
+        with pytest.raises(FileNotFoundError, match="no such file"):
+            load_user_mesh(tmp_path / "nothing.obj")
+        with pytest.raises(ValueError, match="units"):
+            load_user_mesh(p, units="inch")
+
+
+class TestReferenceViews:
+    def test_views_from_a_mesh(self, box, tmp_path, gl):
+        from posematcher.data.geometry import pairwise_rotation_angles_deg
+
+        views = ReferenceViews.from_mesh(write_obj(tmp_path / "box.obj", box), 20, units="mm", obj_id=3)
+        assert len(views) == 20 and views.obj_id == 3 and views.diameter == pytest.approx(box.diameter, rel=1e-4)
+        assert views.source["views"] == 20 and views.source["mesh_sha256"] and views.render_seconds > 0
+        ang = pairwise_rotation_angles_deg(views.R, views.R) + np.eye(20) * 360
+        assert ang.min(1).max() < 70                            # a sphere of directions, no view far from another
+        v = views[0]
+        assert v.mask.mean() > 0.2 and (v.depth[v.mask] > 0).all() and (v.rgb[~v.mask] == 0).all()
+        # the depth back-projects onto the mesh: every masked pixel lies within the object's extent
+        from posematcher.data.geometry import backproject, to_object
+
+        ys, xs = np.nonzero(v.mask)
+        X = to_object(backproject(np.stack([xs, ys], 1).astype(float), v.depth[ys, xs], v.K), v.R, v.t)
+        assert (np.abs(X) <= np.asarray([60.0, 40.0, 25.0]) + 1.0).all()
+
+
+class TestCommands:
+    def test_build_template_from_a_mesh(self, box, tmp_path, tiny_weights, capsys, gl):
+        from posematcher.pose import Template
+
+        out = tmp_path / "box.safetensors"
+        rc = cli.main(["build-template", "--mesh", str(write_obj(tmp_path / "box.obj", box)), "--views", "12",
+                       "--units", "mm", "--out", str(out), "--points", "256", "--template-crop", "64",
+                       "--template-rotations", "0", "--weights", str(tiny_weights), "--no-progress"])
+        text = capsys.readouterr().out
+        assert rc == 0 and "12 views rendered from" in text and "onboarding" in text
+        tpl = Template.load(out)
+        assert tpl.num_points == 256 and tpl.meta["source"]["views"] == 12
+
+    def test_build_template_needs_one_source(self, tmp_path, capsys):
+        rc = cli.main(["build-template", "--bop", str(tmp_path), "--out", str(tmp_path / "x.safetensors")])
+        assert rc == 2 and "--obj-id" in capsys.readouterr().err
+
+    def test_evaluate_with_mesh_onboarding(self, tiny_bop, tiny_weights, tmp_path):
+        from posematcher.eval import EvalConfig, evaluate
+        from posematcher.pose import Template
+
+        cfg = EvalConfig(weights=str(tiny_weights), objects=(1,), max_queries=1, onboarding="mesh",
+                         onboarding_views=10, estimator={"crop_size": 64},
+                         template={"max_points": 128, "crop_size": 64})
+        evaluate(tiny_bop, tmp_path, cfg, progress=False)
+        run = json.loads((tmp_path / "run.json").read_text())
+        assert run["onboarding"] == "mesh" and run["onboarding_seconds"]["1"]["render"] > 0
+        assert run["onboarding_seconds"]["1"]["total"] >= run["onboarding_seconds"]["1"]["render"]
+        src = Template.load(tmp_path / "templates" / "obj_000001.safetensors").meta["source"]
+        assert src["mesh"].endswith("models/obj_000001.ply") and src["views"] == 10
