@@ -387,7 +387,7 @@ def add_estimate(sub) -> None:
     p.add_argument("--K", default=None, help="intrinsics fx,fy,cx,cy (or 9 numbers, row-major)")
     p.add_argument("--camera", default=None, help="intrinsics JSON: BOP camera.json, {cam_K: [9]} or {K: 3x3}")
     p.add_argument("--bbox", type=_floats(4, "x,y,w,h"), default=None,
-                   help="object box x,y,w,h in pixels (default: the whole image)")
+                   help="object box x,y,w,h in pixels (default: none, the object is found in the whole image)")
     add_config_flags(p, EstimatorConfig, "est_")
     p.add_argument("--out", default=None, help="also write the result JSON here")
     p.add_argument("--viz", default=None, help="write a PNG of the matches and the estimated box here")
@@ -415,8 +415,9 @@ def _run_estimate(args) -> int:
     out = {"R": None if res.R is None else np.asarray(res.R).tolist(),
            "t": None if res.t is None else np.asarray(res.t).tolist(), "score": res.score,
            "n_matches": res.n_matches, "n_inliers": res.n_inliers,
-           "reason": res.reason, "rotation_deg": res.rotation_deg, "timings_ms": {k: round(v, 2) for k, v in res.timings.items()},
-           "obj_id": tpl.obj_id}
+           "reason": res.reason, "rotation_deg": res.rotation_deg,
+           "bbox": None if res.bbox is None else [round(v, 1) for v in res.bbox],
+           "timings_ms": {k: round(v, 2) for k, v in res.timings.items()}, "obj_id": tpl.obj_id}
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:
@@ -426,7 +427,7 @@ def _run_estimate(args) -> int:
         from posematcher.pose.views import check_rgb
 
         rgb = check_rgb(img)
-        box = args.bbox if args.bbox is not None else (0.0, 0.0, float(rgb.shape[1]), float(rgb.shape[0]))
+        box = res.bbox if res.bbox is not None else (0.0, 0.0, float(rgb.shape[1]), float(rgb.shape[0]))
         save_png(args.viz, draw_estimate(rgb, K, res, None, None, tpl.pts3d.double().numpy(), None, box,
                                          f"obj {tpl.obj_id}" + (f": {res.reason}" if res.reason else "")))
         print(f"wrote {args.viz}", file=sys.stderr)
@@ -453,7 +454,8 @@ def add_evaluate(sub) -> None:
     p.add_argument("--out", default=None, help="output folder (default: runs/eval_<method>)")
     p.add_argument("--max-queries", type=int, default=None, help="at most this many queries per object")
     p.add_argument("--detections", default=None,
-                   help="boxes: a BOP detections JSON, or 'gt' (default: the dataset's detections named in its "
+                   help="boxes: a BOP detections JSON, 'gt', or 'none' (no box: the object is found in each whole "
+                        "image, the localisation's IoU recorded; default: the dataset's detections named in its "
                         "dataset_info.json, else the ground-truth visible boxes)")
     p.add_argument("--prune", type=float, default=None,
                    help="percent of the object points pruned after each IO-Layer (10-90; default: the network's, 50)")

@@ -57,7 +57,9 @@ class EvalConfig:
         method: ``"posematcher"`` or ``"sift"``.
         split, ref_split: the evaluated split and the reference views' split.
         objects: object ids or names (None: all); max_queries: per object, the first ones (None: all).
-        detections: a detections JSON, ``"gt"``, or None (the dataset's detections, else the ground-truth boxes).
+        detections: a detections JSON, ``"gt"``, ``"none"`` (no box: each query's whole image, the object found
+            by :meth:`PoseEstimator.localise`; its box's IoU with the visible box is recorded), or None (the
+            dataset's detections, else the ground-truth boxes).
         weights, use_kernels: the network (:mod:`posematcher.pose.weights`) and the C++ kernel path.
         onboarding: where the templates come from: ``"refs"`` (the reference split ``ref_split``, BOP's
             image-based setting) or ``"mesh"`` (``onboarding_views`` views rendered from the dataset's
@@ -202,8 +204,8 @@ def detection_source(root: str | Path, cfg: EvalConfig) -> tuple[str, dict | Non
     from ..data.bop import load_detections
 
     root = Path(root)
-    if cfg.detections == "gt":
-        return "gt", None
+    if cfg.detections in ("gt", "none"):
+        return cfg.detections, None
     if cfg.detections is not None:
         return str(cfg.detections), load_detections(cfg.detections)
     info = root / "dataset_info.json"
@@ -352,6 +354,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     det_name, dets = detection_source(root, cfg)
+    whole = det_name == "none"
     log(f"evaluate {cfg.method} on {root} ({cfg.split}): {sum(map(len, by_obj.values()))} queries of "
         f"{len(by_obj)} objects; boxes: {det_name}")
     names = {}
@@ -421,7 +424,12 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 K, _ = ds.camera(sid, im)
                 _, R_gt, t_gt = ds.gts(sid, im)[k]
                 box = query_box(ds, dets, sid, im, oid, k)
-                if box is None:
+                loc_iou = None
+                if whole:                      # no box: the estimator finds the object in the whole image
+                    res = est.estimate(rgb, K, None)
+                    loc_iou = 0.0 if res.bbox is None or box is None else _iou(res.bbox, box)
+                    box = res.bbox
+                elif box is None:
                     from ..pose import PoseResult
 
                     res = PoseResult(None, None, 0.0, 0, {}, {"total": 0.0}, "no detection of the object")
@@ -441,6 +449,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                        "err_add": e["add"], "err_proj": e["proj"], "err_rot": e["rot"], "err_trans": e["trans"],
                        "err_add_init": e0["add"], "err_trans_init": e0["trans"], "reason": res.reason,
                        "diameter": diameter, "symmetric": symmetric, "timings": dict(res.timings),
+                       "loc_iou": loc_iou,
                        "candidates": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in c.items()}
                                       for c in res.candidates]}
                 records.append(rec)
@@ -470,12 +479,23 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
            "template": None if cfg.method == "sift" else dataclasses.asdict(tcfg),
            "dataset": str(root), "metrics_models": mds.models_dir.name, "boxes": det_name, "weights_id": wid, "network_overrides": ov,
            "network": None if model is None else model.config.to_dict(),
+           "localisation": _localisation(records) if whole else None,
            "setup_seconds": round(t_build, 2), "onboarding": cfg.onboarding, "onboarding_seconds": onboarding, "n_failures": sum(r["R"] is None for r in records),
            "failure_reasons": _top_reasons(records),
            # the machine the seconds were measured on
            "cpu": cpu_model_name(), "threads": torch.get_num_threads(), "kernels_isa": CORE_ISA}
     (out / "run.json").write_text(json.dumps(run, indent=1, default=str) + "\n")
     return summary
+
+
+def _localisation(records: Sequence[dict]) -> dict:
+    """The localisation of a run without boxes: mean IoU of the box found with the visible box, the share at IoU
+    >= 0.5 (recall@0.5), and the median of the localisation pass's milliseconds."""
+    ious = np.asarray([r["loc_iou"] for r in records if r["loc_iou"] is not None], np.float64)
+    ms = [r["timings"].get("localise", 0.0) for r in records]
+    return {"n": int(len(ious)), "mean_iou": round(float(ious.mean()), 4) if len(ious) else None,
+            "recall_50": round(float((ious >= 0.5).mean()), 4) if len(ious) else None,
+            "localise_ms_median": round(float(np.median(ms)), 1) if ms else None}
 
 
 def _top_reasons(records: Sequence[dict], n: int = 5) -> dict[str, int]:

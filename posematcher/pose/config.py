@@ -197,6 +197,19 @@ class EstimatorConfig(_Settings):
         "reference view is taken out, one rolled crop and second pass per offset here, degrees, competing with "
         "the candidates (empty: off; 0: one crop at the residual).", _angles_or_off, recorded=True)
 
+    localise_points: int = setting(
+        8192, "without a box: template points (strided over views and rolls) the localisation pass matches the "
+        "whole image against, at match threshold 0.", _pos_int)
+    localise_size: int = setting(
+        640, "without a box: the localisation pass runs on the image scaled so its longer side is at most this "
+        "(pixels, a multiple of 8).", check_crop_size)
+    localise_radius: int = setting(
+        12, "without a box: the matches within this many coarse cells of the density peak of the localisation "
+        "pass's matches give its PnP, whose projected model is the first box.", _pos_int)
+    localise_rounds: int = setting(
+        1, "without a box: times the box is re-framed from the pose estimated in it (the projected model) and the "
+        "pose estimated again (0: the localised box's pose).", _nonneg_int(""))
+
     def __post_init__(self) -> None:
         self._check_fields()
         if self.corr_window and self.refine == "2d":

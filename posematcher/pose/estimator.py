@@ -78,6 +78,8 @@ class PoseResult:
         R_init, t_init: the pose before 3D refinement and the ``depth_calibration`` correction (equal to ``R, t`` when
             both are off).
         rotation_deg: the in-plane rotation hypothesis that gave the pose (degrees; 0 with one hypothesis).
+        bbox: the box ``[x, y, w, h]`` the pose was estimated in (the one given, or the one the localisation found
+            and re-framed without a box; None when the object was not found).
         candidates: every (rotation, roll) candidate that reached PnP, best first (the order that chose the pose):
             dicts ``{"R" [3, 3] or None, "t" [3] or None, "n_inliers", "n_matches", "rotation_deg"}``, the PnP
             poses before the candidate merge and the ``depth_calibration`` (empty for SIFT).
@@ -93,6 +95,7 @@ class PoseResult:
     t_init: np.ndarray | None = None
     rotation_deg: float = 0.0
     candidates: tuple = ()
+    bbox: tuple | None = None
 
     @property
     def ok(self) -> bool:
@@ -113,7 +116,8 @@ def check_bbox(bbox: object, image_hw: tuple[int, int]) -> tuple[float, float, f
     try:
         b = np.asarray(bbox, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise TypeError(f"bbox: expected [x, y, w, h] numbers, got {bbox!r}") from None
+        raise TypeError(f"bbox: expected [x, y, w, h] numbers (or \"image\", or None to find the object), got "
+                        f"{bbox!r}") from None
     if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= 0 or b[3] <= 0:
         raise ValueError(f"bbox: expected [x, y, w, h] with w, h > 0 (BOP convention, pixels), got {bbox!r}")
     return float(b[0]), float(b[1]), float(b[2]), float(b[3])
@@ -282,23 +286,134 @@ class PoseEstimator:
     # ---- the pipeline ------------------------------------------------------------------------------------
     def estimate(self, image, K, bbox=None) -> PoseResult:
         """Pose of the template's object in ``image`` (RGB uint8 ``[H, W, 3]``, float in [0, 1], or a torch
-        ``[3, H, W]`` tensor) with intrinsics ``K [3, 3]`` inside ``bbox = [x, y, w, h]`` (None: whole image).
+        ``[3, H, W]`` tensor) with intrinsics ``K [3, 3]`` inside ``bbox = [x, y, w, h]`` (``"image"``: the whole
+        image is the box, an object that fills it); without a box (``None``) the object is found first (:meth:`localise`), then its pose is estimated in the box found and
+        the box re-framed from that pose ``localise_rounds`` times (an object not found is a result with its
+        reason, never an exception).
 
-        The stages (:data:`STAGES`), each a method taking and returning a dict (the state so far, the keys it adds)
-        and timing itself into ``state["timings"]`` through :func:`timed`:
+        In a box, the stages (:data:`STAGES`), each a method taking and returning a dict (the state so far, the
+        keys it adds) and timing itself into ``state["timings"]`` through :func:`timed`:
         ``hypotheses`` (the crop and its rotated copies) -> ``match`` (the network: retrieval first pass,
         second passes) -> ``solve`` (PnP and 3D refinement per candidate) -> ``select`` (rank, roll refinement,
         merge) -> ``calibrate`` (the depth calibration)."""
         t_all = time.perf_counter()
-        state: dict[str, Any] = {"rgb": check_rgb(image), "K": check_K(K), "bbox": bbox, "timings": {}}
+        rgb, K = check_rgb(image), check_K(K)
+        if isinstance(bbox, str) and bbox == "image":
+            best = self._estimate_in(rgb, K, check_bbox(None, rgb.shape[:2]))
+        elif bbox is not None:
+            best = self._estimate_in(rgb, K, check_bbox(bbox, rgb.shape[:2]))
+        else:
+            best = self._estimate_whole_image(rgb, K)
+        best.timings["total"] = (time.perf_counter() - t_all) * 1e3
+        return best
+
+    def _estimate_in(self, rgb: np.ndarray, K: np.ndarray, bbox: tuple) -> PoseResult:
+        """The stages on the box ``bbox``; the result's timings are theirs (no ``total``)."""
+        state: dict[str, Any] = {"rgb": rgb, "K": K, "bbox": bbox, "timings": {}}
         for name in STAGES:
             state.update(getattr(self, f"_stage_{name}")(state))
-        best = state["best"]
+        best = dataclasses.replace(state["best"], bbox=tuple(float(v) for v in bbox))
         best.timings.clear()
         best.timings.update(state["timings"])
         best.timings["hypotheses"] = float(len(self.config.rotations))
-        best.timings["total"] = (time.perf_counter() - t_all) * 1e3
         return best
+
+    def _estimate_whole_image(self, rgb: np.ndarray, K: np.ndarray) -> PoseResult:
+        """:meth:`localise`, the pose in its box, then ``localise_rounds`` re-framings (the box of the model
+        projected with the last pose, the pose estimated again; a round whose pose fails keeps the last one).
+        Timings: the final box's stages, ``localise`` and ``reframe`` (the earlier rounds)."""
+        tm: dict[str, float] = {}
+        with timed(tm, "localise"):
+            loc = self.localise(rgb, K)
+        if loc["bbox"] is None:
+            return PoseResult(None, None, 0.0, 0, {}, tm, f"object not found: {loc['reason']}")
+        t: dict[str, float] = {}
+        with timed(t, "last"):
+            res = self._estimate_in(rgb, K, loc["bbox"])
+        tm["reframe"] = 0.0                  # the pose estimates before the final one
+        for _ in range(self.config.localise_rounds):
+            box = self.projected_box(res.R, res.t, K, rgb.shape[:2]) if res.ok else None
+            if box is None:
+                break
+            t2: dict[str, float] = {}
+            with timed(t2, "last"):
+                nxt = self._estimate_in(rgb, K, box)
+            if not nxt.ok:
+                tm["reframe"] += t2["last"]
+                break
+            tm["reframe"] += t["last"]
+            res, t = nxt, t2
+        res.timings.update(tm)
+        if not res.ok:                       # no pose in the box found: the object is not there, or not seen
+            res = dataclasses.replace(res, reason=f"object not found: {res.reason} in the box the localisation "
+                                                   f"gave ({loc['n_matches']} matches at threshold 0)")
+        return res
+
+    def localise(self, image, K) -> dict:
+        """Finds the object in a whole image: ``{"bbox": [x, y, w, h] or None, "score", "n_matches", "reason"}``.
+
+        The network matches the image (scaled so its longer side is at most ``localise_size``) against
+        ``localise_points`` template points strided over every view and roll, at match threshold 0; the peak of
+        the matches' confidence density (Gaussian, 2 cells) is the object's centre; PnP on the matches within
+        ``localise_radius`` cells of it gives a pose whose projected model is the box (with fewer than 6 PnP
+        inliers: a square of the radius around the peak).  ``score``: the share of the matches' confidence within
+        the radius.  No match: ``bbox`` None and the reason."""
+        import cv2
+
+        rgb, K = check_rgb(image), check_K(K)
+        cfg = self.config
+        H, W = rgb.shape[:2]
+        s = min(1.0, cfg.localise_size / max(H, W))
+        w, h = max(8, int(W * s) // 8 * 8), max(8, int(H * s) // 8 * 8)
+        img, Ks, A = crop_view(rgb, K, (0.0, 0.0, float(W), float(H)), (h, w))
+        M = self.template.num_points
+        sel = torch.linspace(0, M - 1, min(cfg.localise_points, M), dtype=torch.float64).round().long().unique()
+        cm = getattr(self.model, "coarse_matcher", None)
+        th = cm.threshold if cm is not None else None
+        try:
+            if cm is not None:
+                cm.threshold = 0.0
+            kp, pts, conf, _, _, tidx, _, _ = self._network(img, Ks, A, None, None, sel=sel)
+        finally:
+            if cm is not None:
+                cm.threshold = th
+        if len(kp) == 0 or not float(conf.sum()) > 0:
+            return {"bbox": None, "score": 0.0, "n_matches": int(len(kp)), "reason": "no match in the image"}
+        hc, wc = h // 8, w // 8
+        dens = np.zeros((hc, wc))
+        cell = np.clip((kp // 8).astype(int), 0, [wc - 1, hc - 1])
+        np.add.at(dens, (cell[:, 1], cell[:, 0]), conf)
+        dens = cv2.GaussianBlur(dens, (0, 0), 2.0)
+        py, px = np.unravel_index(int(np.argmax(dens)), dens.shape)
+        c = np.array([px * 8 + 3.5, py * 8 + 3.5])
+        near = np.linalg.norm(kp - c, axis=1) < cfg.localise_radius * 8
+        score = float(conf[near].sum() / conf.sum())
+        res = solve_matches(kp[near], pts[near], conf[near], Ks, A, tidx[near], cfg, {})
+        box = self.projected_box(res.R, res.t, K, (H, W)) if res.ok and res.n_inliers >= 6 else None
+        if box is None:                      # a square of the radius around the peak, in image pixels
+            ci = apply_affine(cv2.invertAffineTransform(A), c[None])[0]
+            side = 2.0 * cfg.localise_radius * 8 / s
+            box = (ci[0] - side / 2, ci[1] - side / 2, side, side)
+        return {"bbox": [float(v) for v in box], "score": score, "n_matches": int(len(kp)), "reason": None}
+
+    def projected_box(self, R, t, K, image_hw: tuple[int, int]) -> tuple | None:
+        """The box ``[x, y, w, h]`` of the template's points projected with the pose ``(R, t)`` (their 1st to
+        99th percentiles), clipped to the image ``(H, W)``; None when the pose is missing, the object is behind
+        the camera or the box is under 4 pixels or outside the image."""
+        if R is None or t is None:
+            return None
+        P = self.template.pts3d[:: max(1, self.template.num_points // 4096)].double().numpy()
+        X = P @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+        if not (X[:, 2] > 1e-6).all():
+            return None
+        uv = X @ np.asarray(K, np.float64).T
+        uv = uv[:, :2] / uv[:, 2:]
+        H, W = image_hw
+        x0, y0 = np.clip(np.percentile(uv, 1, 0), 0, [W, H])
+        x1, y1 = np.clip(np.percentile(uv, 99, 0), 0, [W, H])
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None
+        return (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
 
     def _stage_hypotheses(self, s: dict) -> dict:
         """``rgb``, ``K``, ``bbox`` -> ``Kc`` (the crop's intrinsics), ``A [2, 3]`` (image -> crop pixels),

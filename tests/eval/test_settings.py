@@ -18,7 +18,8 @@ ESTIMATOR_VALUES = {
     "merge_deg": 10.0, "merge_trans": 0.2, "ransac_iters": 50, "ransac_confidence": 0.99, "refine": "none",
     "seed": 3, "cache_object": False, "precision": "auto", "retrieval_views": 2, "rotations": (0.0, 180.0),
     "rotation_candidates": 1, "first_pass_points": 64, "first_pass_layers": 1, "corr_window": 3,
-    "corr_temperature": 0.2, "depth_calibration": 0.9, "roll_refine": (0.0,),
+    "corr_temperature": 0.2, "depth_calibration": 0.9, "roll_refine": (0.0,), "localise_points": 512,
+    "localise_size": 320, "localise_radius": 8, "localise_rounds": 2,
 }
 TEMPLATE_VALUES = {"max_points": 96, "crop_size": 64, "crop_pad": 1.3, "rotations": (0.0, 180.0),
                    "sampling": "fps", "view_percent": 50.0, "seed": 2, "batch_size": 4}

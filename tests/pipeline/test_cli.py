@@ -79,8 +79,9 @@ class TestBuildTemplateAndEstimate:
         assert rc == 0
         d = json.loads(capsys.readouterr().out)
         assert d == json.loads(out.read_text())
-        assert set(d) == {"R", "t", "score", "n_matches", "n_inliers", "reason", "rotation_deg", "timings_ms", "obj_id"}
-        assert (d["R"] is None) == (d["reason"] is not None) and d["obj_id"] == 1
+        assert set(d) == {"R", "t", "score", "n_matches", "n_inliers", "reason", "rotation_deg", "timings_ms", "obj_id",
+                          "bbox"}
+        assert (d["R"] is None) == (d["reason"] is not None) and d["obj_id"] == 1 and d["bbox"] == [100, 60, 120, 120]
         assert viz.read_bytes()[:4] == b"\x89PNG"
 
     def test_camera_json_forms(self, template_file, tiny_weights, query, tmp_path, capsys):

@@ -97,7 +97,8 @@ class TestInjectedMatches:
         keys = {n: k for n, k, _ in seen}
         assert {"Kc", "A", "hyps"} <= keys["match"] and {"jobs", "nets", "scores"} <= keys["solve"]
         assert "results" in keys["select"] and "best" in keys["calibrate"]
-        assert seen[-1][2]["best"] is res and res.ok
+        last = seen[-1][2]["best"]                         # the result, with the box it was estimated in
+        assert res.ok and res.R is last.R and res.t is last.t and res.bbox == pytest.approx(bbox)
 
     def test_timed_adds_the_block_s_milliseconds(self, monkeypatch):
         from posematcher.pose import estimator as E
@@ -248,7 +249,7 @@ class TestInjectedMatches:
 
         monkeypatch.setattr(est, "_network", spy)
         img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
-        res = est.estimate(img, K)
+        res = est.estimate(img, K, "image")
         assert len(seen) == 2 and res.timings["hypotheses"] == 4
         assert res.rotation_deg in (90.0, 180.0) and "retrieval_pass1" in res.timings
         # the two crops are the 90 and 180 degree turns of the plain one
@@ -284,7 +285,7 @@ class TestInjectedMatches:
 
             monkeypatch.setattr(est, "_network", spy)
             monkeypatch.setattr(est, "retrieve_points", ret)
-            est.estimate(img, K)
+            est.estimate(img, K, "image")
             assert calls == want_rolls
             # each roll's candidate score: its two best views' summed score (roll 2: views 2 and 5)
             assert est.roll_scores(fixed, 2) == [(pytest.approx(0.15), 0), (pytest.approx(0.7), 1),
@@ -329,9 +330,10 @@ class TestRealNetwork:
         est = PoseEstimator(template, model=loose, crop_size=64, refine="none")
         img = np.random.default_rng(2).integers(0, 255, (64, 64, 3), dtype=np.uint8)
         box = [0, 0, 32, 32]
-        out = est.estimate_batch([{"image": img, "K": K}, (img, K, box), (img, K)], progress=False)
+        out = est.estimate_batch([{"image": img, "K": K, "bbox": "image"}, (img, K, box), (img, K, "image")],
+                                 progress=False)
         assert len(out) == 3 and all(isinstance(r, PoseResult) for r in out)
-        whole, boxed = est.estimate(img, K), est.estimate(img, K, box)
+        whole, boxed = est.estimate(img, K, "image"), est.estimate(img, K, box)
         assert whole.n_matches > 0 and boxed.n_matches > 0
         for got, want in zip(out, (whole, boxed, whole)):
             assert got.n_matches == want.n_matches
@@ -342,7 +344,7 @@ class TestRealNetwork:
     def test_no_match_gives_a_reason(self, template):
         # threshold 1: no dual-softmax confidence reaches it, so there is no match
         strict = tiny_pose_model(coarse={"threshold": 1.0})
-        res = PoseEstimator(template, model=strict, crop_size=64).estimate(np.zeros((64, 64, 3), np.uint8), K)
+        res = PoseEstimator(template, model=strict, crop_size=64).estimate(np.zeros((64, 64, 3), np.uint8), K, "image")
         assert not res.ok and res.n_matches == 0 and "only 0 matches (PnP needs >= 4)" == res.reason
 
     def test_3d_refinement_runs_after_pnp(self, model, template, monkeypatch):
@@ -370,14 +372,14 @@ class TestRealNetwork:
 
         est.model = Wrapped(model)
         monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, t, len(kp)))
-        res = est.estimate(np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8), K)
+        res = est.estimate(np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8), K, "image")
         assert res.ok and res.n_matches == 20
         assert np.allclose(res.R, R) and np.allclose(res.t_init, t) and np.allclose(res.R_init, R)
         assert not np.allclose(res.t, t) and np.isfinite(res.t).all() and res.timings["refine"] > 0
         # a PnP pose whose points all re-project outside the crop: no valid match, the PnP pose is kept
         far = t + np.array([5000.0, 0.0, 0.0])
         monkeypatch.setattr(E, "solve_pnp", lambda kp, *a, **k: _fixed(R, far, len(kp)))
-        res = est.estimate(np.zeros((120, 160, 3), np.uint8), K)
+        res = est.estimate(np.zeros((120, 160, 3), np.uint8), K, "image")
         assert res.ok and np.array_equal(res.t, far)
 
 
@@ -402,7 +404,7 @@ class TestObjectCache:
         assert cached.config.cache_object and not plain.config.cache_object
         for _ in range(2):
             img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
-            a, b = cached.estimate(img, K), plain.estimate(img, K)
+            a, b = cached.estimate(img, K, "image"), plain.estimate(img, K, "image")
             assert a.ok and b.ok and a.n_matches == b.n_matches > 0
             for k in ("kpts2d", "pts3d", "conf", "inliers", "template_idx"):
                 assert np.array_equal(a.matches[k], b.matches[k]), k
@@ -414,13 +416,13 @@ class TestObjectCache:
         net = tiny_pose_model()
         est = PoseEstimator(template, model=net, crop_size=64, refine="none")
         img = np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         first = est._cache
         with torch.no_grad():
             net.pe3d.mlp[0].weight.mul_(2.0)
-        a = est.estimate(img, K)
+        a = est.estimate(img, K, "image")
         assert est._cache is not first
-        b = PoseEstimator(template, model=net, crop_size=64, refine="none", cache_object=False).estimate(img, K)
+        b = PoseEstimator(template, model=net, crop_size=64, refine="none", cache_object=False).estimate(img, K, "image")
         assert a.n_matches == b.n_matches and np.array_equal(a.matches["conf"], b.matches["conf"])
 
 
@@ -453,7 +455,7 @@ class TestPrecision:
         monkeypatch.setattr(E, "MIN_MATCHES", 1)
         img = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
         calls = count_core_calls(monkeypatch) if ops.HAS_CORE else None
-        res = PoseEstimator(template, model=model, crop_size=128, precision="bf16").estimate(img, K)
+        res = PoseEstimator(template, model=model, crop_size=128, precision="bf16").estimate(img, K, "image")
         assert seen["backbone"] == {torch.bfloat16} and seen["ops"] == {torch.float32}
         if calls is not None:       # the float32 inputs reached the C++ kernels, not a torch fallback
             assert calls["dual_softmax_match"] == len(model.layers) and calls["io_attention_fwd"] > 0, dict(calls)
@@ -461,12 +463,12 @@ class TestPrecision:
         assert np.isfinite(res.matches["conf"]).all()
         seen["backbone"].clear()
         est = PoseEstimator(template, model=model, crop_size=128)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         assert seen["backbone"] == {torch.float32} and est._cache["x_o"].dtype == torch.float32
 
     def test_bf16_cache_dtype(self, model, template):
         est = PoseEstimator(template, model=model, crop_size=64, precision="bf16")
-        est.estimate(np.zeros((64, 64, 3), np.uint8), K)
+        est.estimate(np.zeros((64, 64, 3), np.uint8), K, "image")
         assert est._cache["x_o"].dtype == torch.bfloat16 and est._cache["layer0"]["q"].dtype == torch.float32
 
 
@@ -502,7 +504,7 @@ class TestRetrieval:
 
         monkeypatch.setattr(est, "retrieve_points", spy)
         img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
-        res = est.estimate(img, K)
+        res = est.estimate(img, K, "image")
         assert picked["M"] == template.num_points and "retrieval_pass1" in res.timings
         views = set(template.view_idx[picked["sel"]].tolist())
         assert len(views) == 2 and res.n_matches > 0
@@ -512,8 +514,8 @@ class TestRetrieval:
         assert np.allclose(res.matches["pts3d"], template.pts3d[torch.from_numpy(tidx)].double().numpy(), atol=1e-4)
         # k >= the number of views: one pass over the whole template, as retrieval_views = 0
         full = PoseEstimator(template, model=loose, crop_size=64, retrieval_views=template.num_views, refine="none")
-        r0 = PoseEstimator(template, model=loose, crop_size=64, refine="none").estimate(img, K)
-        r1 = full.estimate(img, K)
+        r0 = PoseEstimator(template, model=loose, crop_size=64, refine="none").estimate(img, K, "image")
+        r1 = full.estimate(img, K, "image")
         assert "retrieval_pass1" not in r1.timings and r1.n_matches == r0.n_matches
 
     def test_first_pass_on_a_strided_subset(self, template, monkeypatch):
@@ -541,7 +543,7 @@ class TestRetrieval:
 
         monkeypatch.setattr(est, "retrieve_points", spy)
         img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
-        res = est.estimate(img, K)
+        res = est.estimate(img, K, "image")
         idx = picked["pred"]["point_idx"]
         assert sizes[0] == len(idx) == M // 2 and (idx[1:] > idx[:-1]).all()
         # every view keeps its share of the subset
@@ -590,7 +592,7 @@ class TestRetrieval:
 
         monkeypatch.setattr(loose, "forward", fwd)
         monkeypatch.setattr(est, "_pose", spy)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         p = seen["pred"]
         want = coarse_expectation(p["feat_c_i"][0], p["hw_c"], 8, p["match_idx_i"],
                                   p["feat_c_o"][p["match_batch"], p["match_idx_kept"]], 0.1)
@@ -624,7 +626,7 @@ class TestRetrieval:
             return real_pose(kp, *a, **k)
 
         monkeypatch.setattr(est, "_pose", spy)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         p = seen["pred"]
         want, _ = correlation_refine(p["feat_f"], p["image_size"], p["match_kpts2d_c"],
                                      p["obj_feat_f"][p["match_batch"], p["match_idx_o"]], 5, 1.0, 0.05)
@@ -633,7 +635,7 @@ class TestRetrieval:
         assert np.abs(got["kp"] - c).max() <= 2.0 + 1e-6 and np.abs(got["kp"] - c).max() > 0
         # off (the default): PnP on the cell centres
         monkeypatch.setattr(base, "_pose", spy)
-        base.estimate(img, K)
+        base.estimate(img, K, "image")
         assert np.array_equal(got["kp"], seen["pred"]["match_kpts2d_c"].double().numpy())
 
     def test_first_pass_stops_early(self, template, monkeypatch):
@@ -655,7 +657,7 @@ class TestRetrieval:
 
         monkeypatch.setattr(loose, "forward", fwd)
         img = (np.random.default_rng(1).random((64, 64, 3)) * 255).astype(np.uint8)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         M = template.num_points
         assert calls[0] == (M, 1) and calls[1][1] is None and calls[1][0] < M
         assert all(a is b for a, b in zip(feats[1][0], feats[0][1]))       # pass 2 reuses pass 1's backbone output
@@ -664,7 +666,7 @@ class TestRetrieval:
         v = est.view_scores(pred)
         assert torch.allclose(v, torch.zeros(template.num_views).index_add_(0, template.view_idx, pred["obj_score"][0]))
         calls.clear()
-        PoseEstimator(template, model=loose, crop_size=64, refine="none", first_pass_layers=1).estimate(img, K)
+        PoseEstimator(template, model=loose, crop_size=64, refine="none", first_pass_layers=1).estimate(img, K, "image")
         assert calls == [(M, None)]
         with pytest.raises(ValueError, match="first_pass_layers"):
             PoseEstimator(template, model=loose, crop_size=64, first_pass_layers=-1)
@@ -686,7 +688,7 @@ class TestInputs:
                                        np.zeros((2, 120, 160, 3), np.uint8), np.zeros((120, 160, 3), np.int32)])
     def test_bad_image(self, model, template, image):
         with pytest.raises((ValueError, TypeError), match="image"):
-            PoseEstimator(template, model=model).estimate(image, K)
+            PoseEstimator(template, model=model).estimate(image, K, "image")
 
     @pytest.mark.parametrize("bbox", [[0, 0, 0, 10], [1, 2, 3], [0, 0, -5, 5], "box"])
     def test_bad_bbox(self, model, template, bbox):
@@ -703,9 +705,9 @@ class TestInputs:
         est = PoseEstimator(template, model=loose, crop_size=64, refine="none")
         u8 = np.random.default_rng(3).integers(0, 255, (64, 64, 3), dtype=np.uint8)
         f = u8.astype(np.float32) / 255.0
-        a = est.estimate(u8, K)
-        b = est.estimate(f, K)
-        c = est.estimate(torch.from_numpy(f).permute(2, 0, 1), K)
+        a = est.estimate(u8, K, "image")
+        b = est.estimate(f, K, "image")
+        c = est.estimate(torch.from_numpy(f).permute(2, 0, 1), K, "image")
         assert a.n_matches > 0
         for r in (b, c):
             assert r.n_matches == a.n_matches and np.array_equal(r.matches["conf"], a.matches["conf"])
@@ -891,12 +893,12 @@ class TestCandidateMerge:
         est = PoseEstimator(template, model=model, refine="none", merge_deg=0.0, rotations=(0.0, 90.0))
         monkeypatch.setattr(est, "_merge", lambda *a, **k: pytest.fail("merge with merge_deg=0"))
         img = (np.random.default_rng(4).random((96, 96, 3)) * 255).astype(np.uint8)
-        est.estimate(img, K)
+        est.estimate(img, K, "image")
         on = PoseEstimator(template, model=model, refine="none", rotations=(0.0, 90.0))   # the default: on
         calls = []
         real = on._merge
         monkeypatch.setattr(on, "_merge", lambda *a, **k: calls.append(a) or real(*a, **k))
-        on.estimate(img, K)
+        on.estimate(img, K, "image")
         assert len(calls) == 1
 
 

@@ -154,3 +154,57 @@ class TestCommands:
         assert run["onboarding_seconds"]["1"]["total"] >= run["onboarding_seconds"]["1"]["render"]
         src = Template.load(tmp_path / "templates" / "obj_000001.safetensors").meta["source"]
         assert src["mesh"].endswith("models/obj_000001.ply") and src["views"] == 10
+
+
+class TestWholeImage:
+    """Mesh in, whole image in, pose out: the shipped weights onboard the procedural box from its OBJ and find it
+    in a 640x480 scene without a box."""
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def onboarded(cls, box, tmp_path_factory, gl):
+        from posematcher.pose import PoseEstimator, build_template
+
+        d = tmp_path_factory.mktemp("whole")
+        views = ReferenceViews.from_mesh(write_obj(d / "box.obj", box), 60, units="mm", obj_id=1)
+        tpl = build_template(views, max_points=4096, rotations=(0.0, 90.0, 180.0, 270.0))
+        return tpl, PoseEstimator(tpl)
+
+    def _scene(self, box, seed):
+        from posematcher.data.generate import default_K, place_object
+        from posematcher.data.geometry import look_at
+        from posematcher.data.render import BackgroundSampler, Light, Renderer
+
+        rng = np.random.default_rng(seed)
+        K = default_K(640, 480)
+        d = rng.normal(size=3)
+        R, _ = look_at(d / np.linalg.norm(d), 1.0)
+        t = place_object(box.diameter, K, rng.uniform(130, 200), (640, 480), rng, margin=0.5)
+        r = Renderer(640, 480)
+        try:
+            out = r.render(box, K, R, t, Light(), BackgroundSampler().sample(rng, 480, 640))
+        finally:
+            r.release()
+        from posematcher.data.bop import mask_bbox
+
+        return out.rgb, K, R, t, mask_bbox(out.mask)
+
+    @pytest.mark.parametrize("seed", [1, 2])
+    def test_pose_without_a_box(self, box, onboarded, seed):
+        from posematcher.eval.evaluate import _iou
+        from posematcher.ops import add
+
+        tpl, est = onboarded
+        rgb, K, R, t, gt_box = self._scene(box, seed)
+        loc = est.localise(rgb, K)
+        assert loc["bbox"] is not None and _iou(loc["bbox"], gt_box) > 0.3, (loc, gt_box)
+        res = est.estimate(rgb, K)                              # no box
+        assert res.ok and _iou(res.bbox, gt_box) > 0.6, (res.bbox, gt_box)
+        err = float(add(box.vertices.astype(np.float64), res.R[None], res.t[None], R[None], t[None])[0])
+        assert err < 0.1 * box.diameter, err
+        assert {"localise", "reframe", "total"} <= set(res.timings)
+
+    def test_object_not_found_is_a_result(self, onboarded):
+        _, est = onboarded
+        res = est.estimate(np.zeros((240, 320, 3), np.uint8), np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]]))
+        assert not res.ok and res.reason.startswith("object not found") and "in the box the localisation" in res.reason
