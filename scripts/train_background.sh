@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# Background training that survives the shell and resumes across sessions.
+# Background training that survives the shell and resumes after the shell is gone.
 #
 #   scripts/train_background.sh start  RUN_DIR [TRAIN ARGS...]   e.g. --preset cpu_small --data data/train_bop
 #   scripts/train_background.sh status RUN_DIR                   alive?, last log rows, summary.json
 #   scripts/train_background.sh stop   RUN_DIR                   SIGTERM: checkpoint at the next step, then exit
 #   scripts/train_background.sh wait   RUN_DIR                   block until the process ends
 #
-# `start` always passes --resume, so running it again (a new session, after a crash or a reboot) continues from
+# `start` always passes --resume, so running it again (after a crash, a reboot or on another day) continues from
 # RUN_DIR's newest checkpoint; the train arguments of the first start are remembered in RUN_DIR/train_args and
 # reused when none are given.  Output goes to RUN_DIR/stdout.log; metrics to RUN_DIR/log.csv and val.csv; the
 # trainer refreshes RUN_DIR/summary.json + loss_curve.png (also: python -m posematcher train-summary RUN_DIR).

@@ -23,10 +23,12 @@ def test_quick_start_runs(tmp_path, capsys):
     code = _snippet()
     assert 'bop = "data/hope_oneshot"' in code
     ns: dict = {}
-    exec(compile(code.replace('"data/hope_oneshot"', repr(str(bop))), "README.md", "exec"), ns)
+    code = code.replace('"data/hope_oneshot"', repr(str(bop))).replace("views=100", "views=12")   # a quick run
+    exec(compile(code, "README.md", "exec"), ns)
     res = ns["res"]
     # a pose of the box (shipped weights on a textured procedural object), or a reason; printed as documented
     assert (res.R is None) == (res.t is None) and (res.R is not None or res.reason)
+    assert ns["views"].source["views"] == 12 and ns["template"].num_points > 0   # onboarded from the mesh
     if res.R is not None:
         assert res.R.shape == (3, 3) and res.t.shape == (3,) and np.isfinite(res.t).all()
     assert capsys.readouterr().out.strip()

@@ -85,11 +85,13 @@ def render_reference_views(obj: ObjectModel, n_views: int = 100, *, size: tuple[
                            span_px: float = 240.0, K: np.ndarray | None = None, progress: bool = False) -> list[dict]:
     """:func:`reference_frames` of ``obj`` rendered here: dicts ``{"rgb" uint8 [H, W, 3], "mask" bool [H, W],
     "depth" float32 [H, W] mm, "K", "R", "t"}``.  ``size`` (W, H) fits the object (``span_px``) and the template
-    crop's margin; ``K``: default :func:`default_K` (the benchmark camera's focal, scaled)."""
+    crop's margin; ``K``: default the benchmark camera's focal length (572.4 px, as the benchmarks' reference views:
+    the same perspective at the same span) centred on the image."""
     if isinstance(n_views, bool) or not isinstance(n_views, int) or n_views < 1:
         raise ValueError(f"views: expected an int >= 1, got {n_views!r}")
     W, H = int(size[0]), int(size[1])
-    K = default_K(W, H) if K is None else check_K(K)
+    f = float(BENCH_K[0, 0])
+    K = np.array([[f, 0.0, (W - 1) / 2.0], [0.0, f, (H - 1) / 2.0], [0.0, 0.0, 1.0]]) if K is None else check_K(K)
     renderer = Renderer(W, H)
     out = []
     bar = _progress(n_views, "render views", progress)

@@ -101,12 +101,13 @@ def write_tables(out: Path, summary: Mapping[str, Any], names: Mapping[str, str]
 
 
 _Q_COLS = ("scene_id", "im_id", "obj_id", "score", "n_matches", "n_inliers", "err_add", "err_proj", "err_rot",
-           "err_trans", "err_add_init", "err_trans_init", "time", "reason")
+           "err_trans", "err_add_init", "err_trans_init", "time", "reason", "loc_iou")
 
 
 def write_queries_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> Path:
     """One row per query: its errors (NaN without a pose; ``*_init`` before the 3D refinement and the depth
-    calibration, ``PoseResult.R_init, t_init``), time, reason."""
+    calibration, ``PoseResult.R_init, t_init``), time, reason, and without boxes the IoU of the box the
+    localisation gave with the visible box (``loc_iou``; empty with boxes)."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(_Q_COLS)

@@ -177,7 +177,7 @@ class ReferenceViews:
         file ``path`` (:func:`~posematcher.data.objects.load_user_mesh`: OBJ + MTL + texture, PLY with vertex
         colours or a texture, GLB, ...; ``units`` ``"auto"`` / ``"mm"`` / ``"cm"`` / ``"m"``) by the project's
         renderer, as the benchmarks' reference split is: directions on a Fibonacci sphere, the object centred
-        spanning ``span_px`` of a ``size`` image, the default light, a black background
+        spanning ``span_px`` of a ``size`` image (the benchmark camera's focal), the default light, a black background
         (:func:`~posematcher.data.generate.render_reference_views`).  The views are rendered here, once; the render
         time is ``views.render_seconds``.  ``source`` records the mesh's path and sha256 and the rendering."""
         import time

@@ -1,11 +1,11 @@
 """A run's summary from its CSV logs: ``RUN_DIR/summary.json`` and ``RUN_DIR/loss_curve.png``.
 
 ``summary.json``: ``steps`` (last logged step), ``total_steps`` and ``finished`` (from the newest checkpoint),
-``samples`` (samples seen), ``hours`` (training time, summed over sessions), ``samples_per_s`` (median of the
+``samples`` (samples seen), ``hours`` (training time, summed over the run's resumptions), ``samples_per_s`` (median of the
 logged steps), ``loss_first`` / ``loss_last`` (means of the first / last 5% of the logged steps, at least one
 row), ``val`` (the last validation row) and ``val_best`` (the best value of each validation metric).
 
-Usage: ``python -m posematcher train-summary RUN_DIR`` (the trainer also refreshes it at the end of a session
+Usage: ``python -m posematcher train-summary RUN_DIR`` (the trainer also refreshes it when a process of the run ends
 and at epoch ends).  ``posematcher train-summary RUN_DIR --publish DIR --name NAME`` also writes the files that
 ship next to published weights (:func:`publish_run`: ``NAME.train_config.json``, ``NAME.train_summary.json``,
 ``NAME.loss_curve.png``, ``NAME.val.csv``) with every path made relative (:func:`portable_path`), so that no

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def gl():
     """The EGL context. The render tests fail loudly (with the apt hint) when EGL is unavailable, never skip."""
     from posematcher.data.render import gl_context
@@ -18,7 +18,7 @@ def gl():
         pytest.fail(str(exc), pytrace=False)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def cube():
     """A 100 mm cube with a procedural (triplanar) texture."""
     import trimesh
@@ -28,7 +28,7 @@ def cube():
     return ObjectModel.from_trimesh(trimesh.creation.box((100.0, 100.0, 100.0)), "test/cube")
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def mesh_files(tmp_path_factory) -> list[Path]:
     """Two small OBJ meshes in mm: a box and an icosphere (procedurally textured when loaded)."""
     import trimesh
@@ -43,7 +43,7 @@ def mesh_files(tmp_path_factory) -> list[Path]:
     return paths
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def small_cache(tmp_path_factory, mesh_files, gl) -> Path:
     """A tiny BOP train_pbr cache: 2 objects x 100 views at 128x128 (enough for T+ in [5, 25] degrees)."""
     from posematcher.data.generate import render_training_set
@@ -57,7 +57,7 @@ def small_cache(tmp_path_factory, mesh_files, gl) -> Path:
     return out
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def textured_mesh_files(tmp_path_factory) -> list[Path]:
     """Two small UV-textured OBJ meshes in mm (stand-ins for the textured HOPE scans)."""
     import trimesh

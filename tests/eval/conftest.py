@@ -9,7 +9,7 @@ from tests.data.conftest import gl  # noqa: F401  (the EGL context fixture: fail
 from tests.factories import textured_benchmark, tiny_pose_model
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def tiny_bop(tmp_path_factory, gl) -> Path:  # noqa: F811
     """Two procedurally textured boxes, 30 reference views and 6 queries each, 320x240 (BOP layout)."""
     out = tmp_path_factory.mktemp("bop")
@@ -17,7 +17,7 @@ def tiny_bop(tmp_path_factory, gl) -> Path:  # noqa: F811
     return out
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def tiny_weights(tmp_path_factory) -> Path:
     """A safetensors file of the tiny test network (its config is in the file: evaluate builds it)."""
     p = tmp_path_factory.mktemp("weights") / "tiny.safetensors"

@@ -208,3 +208,20 @@ class TestWholeImage:
         _, est = onboarded
         res = est.estimate(np.zeros((240, 320, 3), np.uint8), np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]]))
         assert not res.ok and res.reason.startswith("object not found") and "in the box the localisation" in res.reason
+
+
+def test_evaluate_without_boxes_records_the_localisation(tiny_bop, tiny_weights, tmp_path):
+    from posematcher.eval import EvalConfig, evaluate
+
+    cfg = EvalConfig(weights=str(tiny_weights), objects=(1,), max_queries=2, detections="none",
+                     estimator={"crop_size": 64, "localise_points": 256}, template={"max_points": 128, "crop_size": 64})
+    s = evaluate(tiny_bop, tmp_path, cfg, progress=False)
+    run = json.loads((tmp_path / "run.json").read_text())
+    loc = run["localisation"]
+    assert run["boxes"] == "none" and loc["n"] == s["n_queries"] == 2
+    assert 0.0 <= loc["mean_iou"] <= 1.0 and 0.0 <= loc["recall_50"] <= 1.0 and loc["localise_ms_median"] > 0
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "queries.csv")))
+    ious = [float(r["loc_iou"]) for r in rows]
+    assert len(ious) == 2 and abs(sum(ious) / 2 - loc["mean_iou"]) < 1e-3       # per query, and their mean

@@ -6,7 +6,7 @@
 after the checkpoints of the steps before it): a kill at a known point, without timing.
 
 Trains, then every rank writes its parameters to ``RUN_DIR/params_rank{R}.safetensors`` and the sample
-indices it trained on (this session) to ``RUN_DIR/indices_rank{R}.txt``.
+indices it trained on (this process) to ``RUN_DIR/indices_rank{R}.txt``.
 """
 import argparse
 import os
