@@ -1,6 +1,6 @@
 """Argument validators (kornia's ``KORNIA_CHECK`` style): each returns the checked value or raises a ValueError
 that names the argument and what was expected.  The package's one home for the checks of plain numbers and
-choices; imports nothing of posematcher, so every layer may use it.
+choices; imports nothing of posematcher (only NumPy), so every layer may use it.
 
 ``bool`` is never a number here (``True`` is an ``int`` in Python, but a flag passed where a count is expected is a
 bug): ``check_int(True, "n")`` raises.
@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 import numbers
 from typing import Any, Sequence
+
+import numpy as np
 
 __all__ = ["check_int", "check_real", "check_choice", "check_bool"]
 
@@ -37,7 +39,7 @@ def _in_bounds(v: float, min, max, min_open: bool, max_open: bool) -> bool:
 def check_int(value: Any, name: str, *, min: int | None = None, max: int | None = None, note: str = "") -> int:
     """``value`` as an int if it is an integer (not a bool) within ``[min, max]``; ``note`` says what a special
     value means, e.g. ``"0: off"``."""
-    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool) and not type(value).__name__ == "bool_"
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool) and not isinstance(value, np.bool_)
     if not ok or not _in_bounds(int(value), min, max, False, False):
         b = _bounds(min, max, False, False)
         raise ValueError(f"{name}: expected an int{' ' + b if b else ''}{f' ({note})' if note else ''}, "
@@ -49,7 +51,7 @@ def check_real(value: Any, name: str, *, min: float | None = None, max: float | 
                min_open: bool = False, max_open: bool = False, note: str = "") -> float:
     """``value`` as a float if it is a finite real number (not a bool) within the bounds (closed unless
     ``min_open`` / ``max_open``)."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and not type(value).__name__ == "bool_"
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and not isinstance(value, np.bool_)
     if not ok or not math.isfinite(float(value)) or not _in_bounds(float(value), min, max, min_open, max_open):
         b = _bounds(min, max, min_open, max_open)
         raise ValueError(f"{name}: expected a finite number{' ' + b if b else ''}{f' ({note})' if note else ''}, "

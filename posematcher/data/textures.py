@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 __all__ = [
-    "package_dir", "material_image_paths", "evaluation_texture_paths", "HELD_OUT_TEXTURE_SHA256",
+    "package_dir", "file_sha256", "material_image_paths", "evaluation_texture_paths", "HELD_OUT_TEXTURE_SHA256",
     "load_material_images", "value_noise", "noise_texture", "stripes_texture",
     "checker_texture", "dots_texture", "print_texture", "plain_texture", "material_texture", "procedural_texture",
     "TEXTURE_KINDS",
@@ -56,8 +56,13 @@ def _package_dirs(module: str) -> list[Path]:
     return locs or ([Path(spec.origin).parent] if spec.origin else [])
 
 
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def file_sha256(path: str | Path) -> str:
+    """The sha256 hex digest of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 # SHA-256 of the robosuite 1.5.2 textures that ship byte-identical among the LIBERO assets' texture images (the
@@ -90,8 +95,8 @@ def material_image_paths() -> tuple[Path, ...]:
     evaluation texture (:func:`evaluation_texture_paths`, or one of :data:`HELD_OUT_TEXTURE_SHA256`, the robosuite
     images known to ship among them). May be empty (the generators then fall back to procedural textures)."""
     paths = sorted(p for rs in _package_dirs("robosuite") for p in (rs / "models" / "assets" / "textures").glob("*.png"))
-    held = HELD_OUT_TEXTURE_SHA256 | {_file_digest(p) for p in evaluation_texture_paths()}
-    return tuple(p for p in paths if _file_digest(p) not in held)
+    held = HELD_OUT_TEXTURE_SHA256 | {file_sha256(p) for p in evaluation_texture_paths()}
+    return tuple(p for p in paths if file_sha256(p) not in held)
 
 
 @functools.lru_cache(maxsize=256)

@@ -39,6 +39,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from ..model.config import network_overrides as _network_overrides
+from .metrics import box_iou
 
 __all__ = ["EvalConfig", "evaluate", "METHODS", "ONBOARDINGS", "parse_objects", "network_overrides", "template_for",
            "cached_template", "detection_source", "query_box"]
@@ -219,16 +220,6 @@ def detection_source(root: str | Path, cfg: EvalConfig) -> tuple[str, dict | Non
     return "gt", None
 
 
-def _iou(a, b) -> float:
-    ax0, ay0, aw, ah = a
-    bx0, by0, bw, bh = b
-    ix = max(0.0, min(ax0 + aw, bx0 + bw) - max(ax0, bx0))
-    iy = max(0.0, min(ay0 + ah, by0 + bh) - max(ay0, by0))
-    inter = ix * iy
-    u = aw * ah + bw * bh - inter
-    return inter / u if u > 0 else 0.0
-
-
 def query_box(ds, dets, sid, im, oid, k) -> list[float] | None:
     """The box ``[x, y, w, h]`` ``evaluate`` crops the query (scene ``sid``, image ``im``, object ``oid``, its
     ground-truth instance ``k``) of the BOP split ``ds`` with: without detections (``dets`` None, as
@@ -247,7 +238,7 @@ def query_box(ds, dets, sid, im, oid, k) -> list[float] | None:
         return None
     if gt_box is None or len(cands) == 1:
         return cands[0]["bbox"]
-    return max(cands, key=lambda d: _iou(d["bbox"], gt_box))["bbox"]
+    return max(cands, key=lambda d: box_iou(d["bbox"], gt_box))["bbox"]
 
 
 def _template_key(views, tcfg, wid: str | None) -> dict:
@@ -427,7 +418,7 @@ def evaluate(bop_dir: str | Path, out: str | Path, cfg: EvalConfig | None = None
                 loc_iou = None
                 if whole:                      # no box: the estimator finds the object in the whole image
                     res = est.estimate(rgb, K, None)
-                    loc_iou = 0.0 if res.bbox is None or box is None else _iou(res.bbox, box)
+                    loc_iou = 0.0 if res.bbox is None or box is None else box_iou(res.bbox, box)
                     box = res.bbox
                 elif box is None:
                     from ..pose import PoseResult

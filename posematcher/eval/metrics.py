@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 __all__ = ["RATES", "pose_errors", "rates", "summary_dict", "validate_summary", "TRANS_THRESHOLDS_MM",
-           "ADD_THRESHOLDS", "model_points_for_metrics", "metrics_dataset", "metrics_index", "is_success"]
+           "ADD_THRESHOLDS", "model_points_for_metrics", "metrics_dataset", "metrics_index", "is_success", "box_iou"]
 
 RATES = ("add_s_01d", "proj_5px", "cm5deg5")
 TRANS_THRESHOLDS_MM = np.linspace(0.0, 100.0, 51)     # the translation-accuracy curve (refinement figure)
@@ -157,3 +157,19 @@ def validate_summary(s: Any) -> None:
         need(isinstance(k, str) and k.isdigit(), f"objects: key {k!r} must be an obj_id string")
         check_rates(v, f"objects.{k}", True)
     need(sum(v["n"] for v in s["objects"].values()) == s["n_queries"], "n_queries must equal the sum of objects' n")
+
+
+def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """Intersection over union of two boxes ``[x, y, w, h]`` (pixels; 0 when the union is empty).
+
+    Example:
+        >>> box_iou([0, 0, 2, 2], [1, 0, 2, 2])
+        0.3333333333333333
+    """
+    ax0, ay0, aw, ah = (float(v) for v in a)
+    bx0, by0, bw, bh = (float(v) for v in b)
+    ix = max(0.0, min(ax0 + aw, bx0 + bw) - max(ax0, bx0))
+    iy = max(0.0, min(ay0 + ah, by0 + bh) - max(ay0, by0))
+    inter = ix * iy
+    u = aw * ah + bw * bh - inter
+    return inter / u if u > 0 else 0.0

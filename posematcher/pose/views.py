@@ -184,6 +184,7 @@ class ReferenceViews:
 
         from ..data.generate import render_reference_views
         from ..data.objects import load_user_mesh
+        from ..data.textures import file_sha256
 
         p = Path(path)
         t0 = time.perf_counter()
@@ -191,22 +192,12 @@ class ReferenceViews:
         frames = render_reference_views(obj, views, size=size, span_px=span_px, progress=progress)
         vs = [View(f["rgb"], f["mask"], f["depth"], f["K"], f["R"], f["t"], i) for i, f in enumerate(frames)]
         unit = next((n.split(": ")[1] for n in obj.notes if n.startswith("units: ")), units)
-        source = {"mesh": str(p.resolve()), "mesh_sha256": _file_sha256(p)[:16], "views": int(views),
+        source = {"mesh": str(p.resolve()), "mesh_sha256": file_sha256(p)[:16], "views": int(views),
                   "size": [int(size[0]), int(size[1])], "span_px": float(span_px), "units": unit}
         out = cls.from_list(vs, obj_id=int(obj_id), diameter=obj.diameter, symmetric=symmetric,
                             name=name or obj.name, source=source)
         out.render_seconds = time.perf_counter() - t0
         return out
-
-
-def _file_sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def select_views_fps(R: np.ndarray, percent: float, start: int = 0) -> np.ndarray:

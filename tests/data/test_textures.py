@@ -60,7 +60,7 @@ class TestTrainingMaterials:
         rs, lb = fake_packages
         monkeypatch.setattr(textures, "_package_dirs", lambda module: [rs] if module == "robosuite" else [])
         monkeypatch.setattr(textures, "HELD_OUT_TEXTURE_SHA256",
-                            frozenset({textures._file_digest(rs / "models" / "assets" / "textures" / "shared.png")}))
+                            frozenset({textures.file_sha256(rs / "models" / "assets" / "textures" / "shared.png")}))
         textures.material_image_paths.cache_clear()
         textures.evaluation_texture_paths.cache_clear()
         assert textures.evaluation_texture_paths() == ()

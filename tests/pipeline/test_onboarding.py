@@ -191,7 +191,7 @@ class TestWholeImage:
 
     @pytest.mark.parametrize("seed", [1, 2])
     def test_pose_without_a_box(self, box, onboarded, seed):
-        from posematcher.eval.evaluate import _iou
+        from posematcher.eval.metrics import box_iou as _iou
         from posematcher.ops import add
 
         tpl, est = onboarded
